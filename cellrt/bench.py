@@ -1,0 +1,62 @@
+"""The harness behind `cellrt bench`.
+
+Each benchmark is a function `run(report) -> dict[str, float]` in
+cellrt/benchmarks/<name>.py, imported only when it is asked for. Figure names
+end in their unit (`_us`, `_ms`, `_s`, `_per_s`, `_x`, `_mm`, `_bytes`,
+`_frac`, or a plain count). `--json` prints one object
+`{benchmark: {figure: number}}` on stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import time
+from collections.abc import Callable
+
+from cellrt.errors import BadInput
+
+# name -> module; the order is the order they run in.
+BENCHMARKS: dict[str, str] = {
+    "bus": "cellrt.benchmarks.bus",
+    "recorder": "cellrt.benchmarks.recorder",
+}
+
+
+def select(only: str | None) -> list[str]:
+    if not only:
+        return list(BENCHMARKS)
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise BadInput("--only", f"unknown benchmark {', '.join(unknown)} (known: {', '.join(BENCHMARKS)})")
+    return names
+
+
+def run(names: list[str], report: Callable[[str], None]) -> dict[str, dict[str, float]]:
+    results: dict[str, dict[str, float]] = {}
+    for name in names:
+        report(f"bench {name}: running")
+        t0 = time.perf_counter()
+        figures = importlib.import_module(BENCHMARKS[name]).run(report)
+        results[name] = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in figures.items()}
+        report(f"bench {name}: done in {time.perf_counter() - t0:.1f} s")
+    return results
+
+
+def main(args) -> int:
+    names = select(args.only)
+
+    def report(line: str) -> None:
+        sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    results = run(names, report)
+    if args.json:
+        sys.stdout.write(json.dumps(results, indent=None) + "\n")
+    else:
+        for name, figures in results.items():
+            for fig, val in figures.items():
+                sys.stdout.write(f"{name}.{fig:<34} {val}\n")
+    return 0

@@ -52,7 +52,7 @@ class Message(Struct, kw_only=True, forbid_unknown_fields=True):
 # --- motion ---------------------------------------------------------------
 
 
-class Toolpath(Message):
+class Toolpath(Message, kw_only=True):
     """One cycle's toolpath: z (mm) at the 20 points y (mm) and the Chebyshev coefficients that made it."""
 
     job_id: str = ""
@@ -62,7 +62,7 @@ class Toolpath(Message):
     coeffs: Coeffs5 | None = None
 
 
-class RobotState(Message):
+class RobotState(Message, kw_only=True):
     tcp_pose: Pose6
     joints: Joints6
     tcp_force: Wrench6
@@ -72,7 +72,7 @@ class RobotState(Message):
     speed_scaling: float = 1.0
 
 
-class GripperState(Message):
+class GripperState(Message, kw_only=True):
     """The compliant gripper holds the strip at two ends; one end is released before each capture."""
 
     reference_closed: bool
@@ -90,7 +90,7 @@ class Marker(Struct, kw_only=True, forbid_unknown_fields=True):
     occluded: bool = False
 
 
-class MarkerFrame(Message):
+class MarkerFrame(Message, kw_only=True):
     """One Vicon frame: labelled markers in the world frame (mm)."""
 
     frame_number: Annotated[int, Meta(ge=0)]
@@ -98,7 +98,7 @@ class MarkerFrame(Message):
     markers: list[Marker]
 
 
-class Snapshot(Message):
+class Snapshot(Message, kw_only=True):
     """The strip's shape after a cycle: midline deflection at the 8 trackers (coupon frame, mm)."""
 
     job_id: str = ""
@@ -112,7 +112,7 @@ class Snapshot(Message):
 # --- commands -------------------------------------------------------------
 
 
-class Command(Message):
+class Command(Message, kw_only=True):
     """A command to a driver. Drivers refuse stale, duplicate or out-of-deadline commands."""
 
     job_id: Annotated[str, Meta(min_length=1, max_length=128)]
@@ -123,7 +123,7 @@ class Command(Message):
     args: dict[str, float | int | str | bool] = {}
 
 
-class Reply(Message):
+class Reply(Message, kw_only=True):
     job_id: str
     seq: Seq
     status: Literal["done", "refused", "failed"]
@@ -135,7 +135,7 @@ class Reply(Message):
         return self.status == "done"
 
 
-class Heartbeat(Message):
+class Heartbeat(Message, kw_only=True):
     node: NodeName
     seq: Seq
     state: str = "ok"
@@ -144,7 +144,7 @@ class Heartbeat(Message):
 # --- decisions (published by the runtime so that the recorder logs them) ---
 
 
-class StateTransition(Message):
+class StateTransition(Message, kw_only=True):
     job_id: str
     cycle: Annotated[int, Meta(ge=0)]
     source: str
@@ -153,7 +153,7 @@ class StateTransition(Message):
     elapsed_ms: float = 0.0
 
 
-class TwinPrediction(Message):
+class TwinPrediction(Message, kw_only=True):
     """The twin's prediction of the next cycle's shape, given the toolpath about to run."""
 
     job_id: str
@@ -163,7 +163,7 @@ class TwinPrediction(Message):
     coeffs: Coeffs5 | None = None
 
 
-class RlsUpdate(Message):
+class RlsUpdate(Message, kw_only=True):
     """An RLS correction of B (the Koopman control matrix) after a measured cycle."""
 
     job_id: str
@@ -177,7 +177,7 @@ class RlsUpdate(Message):
     p_trace: float = 0.0
 
 
-class PlanResult(Message):
+class PlanResult(Message, kw_only=True):
     """The MPC's answer: the whole horizon, of which only the first toolpath is applied."""
 
     job_id: str
@@ -191,7 +191,7 @@ class PlanResult(Message):
     solve_ms: float = 0.0
 
 
-class Fault(Message):
+class Fault(Message, kw_only=True):
     job_id: str = ""
     node: str
     state: str = ""
@@ -200,7 +200,7 @@ class Fault(Message):
     severity: Literal["warning", "fault"] = "fault"
 
 
-class JobMetadata(Message):
+class JobMetadata(Message, kw_only=True):
     """What a job ran with; the recorder also stores it as an MCAP metadata record."""
 
     job_id: str
@@ -214,7 +214,7 @@ class JobMetadata(Message):
     resumed_from: str = ""
 
 
-class CycleRecord(Message):
+class CycleRecord(Message, kw_only=True):
     """One record per completed cycle, so a cut-off log still says which cycles finished."""
 
     job_id: str
@@ -227,7 +227,7 @@ class CycleRecord(Message):
     solve_ms: float = 0.0
 
 
-class JobEnd(Message):
+class JobEnd(Message, kw_only=True):
     job_id: str
     outcome: Literal["done", "faulted", "aborted"]
     cycles: int
@@ -235,7 +235,7 @@ class JobEnd(Message):
     detail: str = ""
 
 
-class RecorderStats(Message):
+class RecorderStats(Message, kw_only=True):
     """The recorder reports what it wrote and, loudly, anything it had to drop."""
 
     received: int
@@ -244,7 +244,7 @@ class RecorderStats(Message):
     queue_depth: int = 0
 
 
-class Operator(Message):
+class Operator(Message, kw_only=True):
     """An operator's request to a running job (pause, resume, abort)."""
 
     action: Literal["pause", "resume", "abort"]

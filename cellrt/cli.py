@@ -20,6 +20,7 @@ from cellrt import __version__
 
 # Modules that register subcommands; only commands that work are listed.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "cellrt.bus_commands",
     "cellrt.bench_commands",
 )
 

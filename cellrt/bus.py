@@ -1,0 +1,416 @@
+"""The cell's bus: zenoh sessions, typed publish/subscribe, commands with deadlines, liveliness.
+
+Topology: one *router* session listens (by default on tcp/127.0.0.1:7447, loopback
+only) and every node (runtime, drivers, recorder, operator) connects to it as a
+*client*. Peers in zenoh 1.x do not forward for each other, and we turn off
+multicast and gossip scouting so nothing is discovered, or exposed, beyond the
+endpoints named in the config. Failing to reach the router is an error, never a
+silently empty session.
+
+Messages travel as JSON (cellrt.messages) with the message type's name in the
+sample's attachment, so the recorder writes them with their JSON Schema and a
+receiver decodes them with their type (and refuses a malformed one).
+
+Every session is closed: zenoh keeps a process alive forever if a session with a
+callback is left open at exit, so `Bus` is a context manager, closing is
+idempotent and an atexit hook closes any session still open.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import os
+import signal
+import threading
+import time
+import weakref
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from cellrt import messages as m
+from cellrt import topics
+from cellrt.errors import BadInput, BusError
+
+log = logging.getLogger("cellrt.bus")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENDPOINT_ENV = "CELLRT_BUS"
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+_open_sessions: weakref.WeakSet[Bus] = weakref.WeakSet()
+
+
+def default_endpoint() -> str:
+    return os.environ.get(ENDPOINT_ENV, DEFAULT_ENDPOINT)
+
+
+@dataclass
+class BusConfig:
+    """What a node needs to join the cell's bus.
+
+    `zenoh` holds extra zenoh settings (JSON5 paths -> values) for multi-host cells:
+    TLS endpoints, certificates, access control. They are applied last.
+    """
+
+    mode: str = "client"  # "client" for nodes, "router" for the hub
+    connect: list[str] = field(default_factory=lambda: [default_endpoint()])
+    listen: list[str] = field(default_factory=list)
+    lease_ms: int = 1000
+    connect_timeout_ms: int = 3000
+    zenoh: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def router(cls, endpoint: str | None = None, **kw: Any) -> BusConfig:
+        return cls(mode="router", connect=[], listen=[endpoint or default_endpoint()], **kw)
+
+    @classmethod
+    def client(cls, endpoint: str | None = None, **kw: Any) -> BusConfig:
+        return cls(mode="client", connect=[endpoint or default_endpoint()], **kw)
+
+    @classmethod
+    def from_file(cls, path: str | Path, role: str = "client") -> BusConfig:
+        """A cell config file (JSON5): {router: "tcp/host:port", lease_ms, connect_timeout_ms, zenoh: {...}}."""
+        import json5
+
+        p = Path(path)
+        try:
+            raw = json5.loads(p.read_text())
+        except FileNotFoundError:
+            raise BadInput(str(p), "bus config file not found") from None
+        except ValueError as e:
+            raise BadInput(str(p), f"not valid JSON5: {e}") from None
+        return cls.from_dict(raw, role=role, where=str(p))
+
+    @classmethod
+    def from_dict(cls, raw: Any, role: str = "client", where: str = "bus config") -> BusConfig:
+        if not isinstance(raw, dict):
+            raise BadInput(where, "expected an object at the top level")
+        known = {"router", "listen", "lease_ms", "connect_timeout_ms", "zenoh"}
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise BadInput(where, f"unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        router = raw.get("router", DEFAULT_ENDPOINT)
+        if not isinstance(router, str) or "/" not in router:
+            raise BadInput(f"{where}: router", f"expected an endpoint like 'tcp/127.0.0.1:7447', got {router!r}")
+        listen = raw.get("listen", [router])
+        if not isinstance(listen, list) or not all(isinstance(x, str) for x in listen):
+            raise BadInput(f"{where}: listen", "expected a list of endpoint strings")
+        for key in ("lease_ms", "connect_timeout_ms"):
+            v = raw.get(key, 1000 if key == "lease_ms" else 3000)
+            if not isinstance(v, int) or isinstance(v, bool) or not 100 <= v <= 60_000:
+                raise BadInput(f"{where}: {key}", f"expected an integer from 100 to 60000 (ms), got {v!r}")
+        extra = raw.get("zenoh", {})
+        if not isinstance(extra, dict):
+            raise BadInput(f"{where}: zenoh", "expected an object of zenoh settings")
+        common = dict(
+            lease_ms=raw.get("lease_ms", 1000), connect_timeout_ms=raw.get("connect_timeout_ms", 3000), zenoh=extra
+        )
+        if role == "router":
+            return cls(mode="router", connect=[], listen=listen, **common)
+        return cls(mode="client", connect=[router], **common)
+
+    def to_zenoh(self) -> zenoh.Config:
+        c = zenoh.Config()
+        settings: dict[str, Any] = {
+            "mode": self.mode,
+            "scouting/multicast/enabled": False,
+            "scouting/gossip/enabled": False,
+            "transport/link/tx/lease": self.lease_ms,
+            # Declare the link dead after lease/keep_alive silent intervals; 4 is zenoh's default ratio.
+            "transport/link/tx/keep_alive": 4,
+            "listen/endpoints": self.listen,
+            "connect/endpoints": self.connect,
+        }
+        if self.mode == "client":
+            settings["connect/timeout_ms"] = self.connect_timeout_ms
+            settings["connect/exit_on_failure"] = True
+        settings.update(self.zenoh)
+        for key, value in settings.items():
+            try:
+                c.insert_json5(key, json.dumps(value))
+            except Exception as e:  # zenoh raises its own ZError with a long Rust message
+                raise BadInput(f"bus config: {key}", f"zenoh refused {value!r}: {str(e).splitlines()[0]}") from None
+        return c
+
+
+@dataclass(frozen=True)
+class Received:
+    """One sample as it arrived: key, the type name it claimed, raw JSON payload, times."""
+
+    key: str
+    type_name: str
+    payload: bytes
+    recv_ns: int
+
+
+class Bus:
+    """One node's session on the cell's bus."""
+
+    def __init__(self, config: BusConfig, cell_id: str, node: str) -> None:
+        self.cell_id = topics.check_cell_id(cell_id)
+        self.node = topics.check_node(node)
+        self.config = config
+        self._session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        self._lock = threading.Lock()
+        self.decode_errors = 0
+
+    # --- lifecycle ---------------------------------------------------------------
+
+    def open(self) -> Bus:
+        try:
+            self._session = zenoh.open(self.config.to_zenoh())
+        except zenoh.ZError as e:
+            first = str(e).split(" at ")[0]
+            where = ", ".join(self.config.connect or self.config.listen)
+            raise BusError(f"cannot open the bus ({self.config.mode} at {where}): {first}") from None
+        _open_sessions.add(self)
+        return self
+
+    def close(self) -> None:
+        with self._lock:
+            session, self._session = self._session, None
+            declared, self._declared = self._declared, []
+            self._publishers.clear()
+        if session is None:
+            return
+        for obj in reversed(declared):
+            try:
+                obj.undeclare()
+            except Exception:  # already gone with a dead session: closing must still finish
+                pass
+        try:
+            session.close()
+        except Exception as e:
+            log.debug("closing session: %s", e)
+
+    def __enter__(self) -> Bus:
+        return self.open() if self._session is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise BusError(f"the bus session of {self.node} is not open")
+        return self._session
+
+    def _keep(self, obj: Any) -> Any:
+        with self._lock:
+            self._declared.append(obj)
+        return obj
+
+    def key(self, topic: topics.Topic) -> str:
+        return topic.key(self.cell_id)
+
+    # --- publish / subscribe -------------------------------------------------------
+
+    def publish(self, key: str | topics.Topic, msg: m.Message) -> None:
+        k = self.key(key) if isinstance(key, topics.Topic) else key
+        payload = m.encode(msg)
+        pub = self._publishers.get(k)
+        if pub is None:
+            # BLOCK, not zenoh's default DROP: a burst must not silently lose log records. It only
+            # waits when the network queue is full; the recorder's own queue never pushes back.
+            pub = self._publishers[k] = self._keep(
+                self.session.declare_publisher(k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
+            )
+        pub.put(payload, attachment=type(msg).__name__.encode())
+
+    def subscribe_raw(self, key: str, callback: Callable[[Received], None]) -> zenoh.Subscriber:
+        """Every sample under `key`, undecoded (the recorder wants the bytes as they came)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            try:
+                callback(
+                    Received(
+                        key=str(sample.key_expr),
+                        type_name=att.to_bytes().decode(errors="replace") if att is not None else "",
+                        payload=sample.payload.to_bytes(),
+                        recv_ns=time.time_ns(),
+                    )
+                )
+            except Exception:  # zenoh would print and swallow it; log it with our name instead
+                log.exception("subscriber callback on %s failed", key)
+
+        return self._keep(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe(
+        self,
+        key: str | topics.Topic,
+        cls: type[m.Message],
+        callback: Callable[[m.Message, str], None],
+    ) -> zenoh.Subscriber:
+        """Typed messages under `key`; a malformed one is counted and logged, never delivered."""
+        k = self.key(key) if isinstance(key, topics.Topic) else key
+
+        def on_raw(r: Received) -> None:
+            try:
+                msg = m.decode(r.payload, cls, where=r.key)
+            except BadInput as e:
+                self.decode_errors += 1
+                log.warning("dropped a malformed message: %s", e)
+                return
+            callback(msg, r.key)
+
+        return self.subscribe_raw(k, on_raw)
+
+    # --- commands ------------------------------------------------------------------
+
+    def request(self, node: str, cmd: m.Command, timeout_s: float | None = None) -> m.Reply:
+        """Send a command to a node and wait for its reply, at most until the command's deadline."""
+        key = topics.command_key(self.cell_id, node)
+        if timeout_s is None:
+            timeout_s = max(0.001, (cmd.deadline_ns - time.time_ns()) / 1e9)
+        replies = self.session.get(
+            key, payload=m.encode(cmd), attachment=b"Command", encoding=JSON, timeout=timeout_s
+        )
+        errors: list[str] = []
+        for reply in replies:
+            if reply.ok is None:
+                errors.append(reply.err.payload.to_bytes().decode(errors="replace"))
+                continue
+            rep = m.decode(reply.ok.payload.to_bytes(), m.Reply, where=f"reply from {node}")
+            if rep.job_id != cmd.job_id or rep.seq != cmd.seq:
+                raise BadInput(f"reply from {node}", f"answers job {rep.job_id} #{rep.seq}, asked {cmd.job_id} #{cmd.seq}")
+            return rep
+        detail = f": {errors[0]}" if errors else ""
+        raise BusError(f"no reply from {node} to {cmd.action!r} within {timeout_s:.2f} s{detail}")
+
+    def serve(self, node: str, handler: Callable[[m.Command], m.Reply | None], *, threaded: bool = True) -> Any:
+        """Answer commands sent to `node`.
+
+        The handler gets a validated Command and returns its Reply. With
+        `threaded`, each command is handled on its own thread so a long motion
+        does not block zenoh's receive thread (and a `stop` can arrive meanwhile).
+        A malformed command is answered `refused` with the reason.
+        """
+        key = topics.command_key(self.cell_id, node)
+
+        def answer(query: zenoh.Query, reply: m.Reply) -> None:
+            try:
+                query.reply(key, m.encode(reply), encoding=JSON, attachment=b"Reply")
+            finally:
+                query.drop()
+
+        def handle(query: zenoh.Query) -> None:
+            payload = query.payload
+            try:
+                cmd = m.decode(payload.to_bytes() if payload is not None else b"", m.Command, where=key)
+            except BadInput as e:
+                answer(query, m.Reply(job_id="?", seq=0, status="refused", reason=str(e)))
+                return
+            try:
+                rep = handler(cmd)
+            except Exception as e:  # a handler bug must still answer, or the caller waits out its deadline
+                log.exception("command %s failed", cmd.action)
+                rep = m.Reply(job_id=cmd.job_id, seq=cmd.seq, status="failed", reason=f"{type(e).__name__}: {e}")
+            if rep is not None:
+                answer(query, rep)
+
+        def on_query(query: zenoh.Query) -> None:
+            if threaded:
+                threading.Thread(target=handle, args=(query,), name=f"cmd-{node}", daemon=True).start()
+            else:
+                handle(query)
+
+        return self._keep(self.session.declare_queryable(key, on_query))
+
+    # --- liveliness ------------------------------------------------------------------
+
+    def declare_alive(self) -> zenoh.LivelinessToken:
+        return self._keep(self.session.liveliness().declare_token(topics.alive_key(self.cell_id, self.node)))
+
+    def alive_nodes(self, timeout_s: float = 0.5) -> set[str]:
+        replies = self.session.liveliness().get(topics.alive_root(self.cell_id), timeout=timeout_s)
+        return {topics.node_of_alive_key(str(r.ok.key_expr)) for r in replies if r.ok is not None}
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> zenoh.Subscriber:
+        """Call back (node, alive) when a node's token appears or vanishes (present ones reported first)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(topics.node_of_alive_key(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback failed")
+
+        sub = self.session.liveliness().declare_subscriber(topics.alive_root(self.cell_id), on_sample, history=True)
+        return self._keep(sub)
+
+    def wait_for(self, nodes: set[str] | list[str], timeout_s: float) -> set[str]:
+        """Wait until every node in `nodes` is alive; returns the ones still missing at the timeout."""
+        want = set(nodes)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            missing = want - self.alive_nodes(timeout_s=0.3)
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.05)
+
+
+class LivenessWatch:
+    """Tracks which nodes are alive and fires a callback when one that must stay alive vanishes."""
+
+    def __init__(self, bus: Bus, on_lost: Callable[[str], None] | None = None) -> None:
+        self.alive: set[str] = set()
+        self.lost: list[tuple[str, int]] = []
+        self._cond = threading.Condition()
+        self._on_lost = on_lost
+        bus.watch_alive(self._changed)
+
+    def _changed(self, node: str, alive: bool) -> None:
+        with self._cond:
+            if alive:
+                self.alive.add(node)
+            else:
+                self.alive.discard(node)
+                self.lost.append((node, time.time_ns()))
+            self._cond.notify_all()
+        if not alive and self._on_lost is not None:
+            self._on_lost(node)
+
+    def wait(self, predicate: Callable[[set[str]], bool], timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self.alive), timeout=timeout_s)
+
+
+def _close_all() -> None:
+    for bus in list(_open_sessions):
+        bus.close()
+
+
+atexit.register(_close_all)
+
+
+@contextmanager
+def terminate_on_signals() -> Iterator[threading.Event]:
+    """Turn SIGTERM/SIGINT into a set Event so a node's main loop ends and closes its session."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def run_router(endpoint: str, stop: threading.Event, config: BusConfig | None = None) -> None:
+    """The cell's hub: a zenoh router that forwards between the nodes, until `stop` is set."""
+    cfg = config or BusConfig.router(endpoint)
+    with Bus(cfg, "router", "router"):
+        log.info("bus router listening on %s", ", ".join(cfg.listen))
+        stop.wait()

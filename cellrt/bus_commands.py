@@ -1,0 +1,68 @@
+"""`cellrt router` (the bus hub) and `cellrt record` (the recorder process)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default tcp/127.0.0.1:7447 or $CELLRT_BUS)")
+    p.add_argument("--bus-config", metavar="FILE", help="cell bus config (JSON5) for a multi-host cell")
+    p.add_argument("--cell-id", default="cell1", help="the cell's id on the bus (default cell1)")
+
+
+def bus_config(args: argparse.Namespace, role: str = "client"):
+    from cellrt.bus import BusConfig
+
+    if getattr(args, "bus_config", None):
+        return BusConfig.from_file(args.bus_config, role=role)
+    return BusConfig.router(args.bus) if role == "router" else BusConfig.client(args.bus)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("router", help="run the cell's bus hub (a zenoh router, loopback by default)")
+    add_bus_args(p)
+    p.set_defaults(handler="cellrt.bus_commands:router_main")
+
+    p = sub.add_parser("record", help="record everything on the cell's bus into one MCAP file")
+    add_bus_args(p)
+    p.add_argument("--out", metavar="FILE", help="the MCAP file (default logs/<cell-id>-<time>.mcap)")
+    p.add_argument("--flush-period", type=float, default=0.5, metavar="S", help="close a chunk at least this often")
+    p.set_defaults(handler="cellrt.bus_commands:record_main")
+
+
+def router_main(args: argparse.Namespace) -> int:
+    from cellrt.bus import run_router, terminate_on_signals
+
+    cfg = bus_config(args, role="router")
+    with terminate_on_signals() as stop:
+        run_router(cfg.listen[0], stop, cfg)
+    return 0
+
+
+def record_main(args: argparse.Namespace) -> int:
+    import logging
+    import sys
+    from pathlib import Path
+
+    from cellrt.bus import Bus, terminate_on_signals
+    from cellrt.recorder import Recorder, default_log_path
+
+    out = Path(args.out) if args.out else default_log_path(args.cell_id)
+    bus = Bus(bus_config(args), args.cell_id, "recorder")
+    with terminate_on_signals() as stop:
+        bus.open()
+        rec = Recorder(bus, out, flush_period_s=args.flush_period).start()
+        logging.getLogger("cellrt.recorder").info("recording cell %s into %s", args.cell_id, rec.sink.part)
+        sys.stderr.flush()
+        try:
+            while not stop.wait(0.2):
+                if not rec.healthy:
+                    break
+        finally:
+            path = rec.stop()
+    if not rec.healthy and rec._error is not None:
+        sys.stderr.write(f"cellrt record: error: the writer failed: {rec._error}\n")
+        return 1
+    sys.stderr.write(f"cellrt record: log closed: {path}\n")
+    return 0

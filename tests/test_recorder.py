@@ -1,0 +1,143 @@
+"""The recorder as a separate process: everything in, everything out, and crash safety."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import msgspec
+import procs
+import pytest
+from samples import all_samples
+
+from cellrt import messages as m
+from cellrt.errors import BadInput
+from cellrt.logread import LogState, iter_log
+from cellrt.recorder import McapSink
+
+CELL = "cell1"
+
+
+def start_recorder(ep: str, out, flush: str = "0.5") -> subprocess.Popen:
+    p = procs.cellrt("record", "--bus", ep, "--cell-id", CELL, "--out", str(out), "--flush-period", flush)
+    deadline = time.monotonic() + 15
+    from cellrt.bus import Bus, BusConfig
+
+    with Bus(BusConfig.client(ep), CELL, "probe") as bus:
+        missing = bus.wait_for({"recorder"}, max(0.1, deadline - time.monotonic()))
+    assert not missing, p.stderr.read().decode() if p.poll() is not None else "recorder never became alive"
+    return p
+
+
+def run_peer(*args: str, timeout: float = 60) -> None:
+    r = subprocess.run([sys.executable, "tests/peer.py", *args], cwd=procs.ROOT, capture_output=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr.decode()
+
+
+def read(path):
+    st = LogState(path=path)
+    msgs = list(iter_log(path, st))
+    return msgs, st
+
+
+def test_every_type_in_and_out(router, tmp_path):
+    out = tmp_path / "job.mcap"
+    rec = start_recorder(router, out)
+    n = 50
+    run_peer("publish", router, str(n), "0")
+    time.sleep(0.3)
+    assert procs.stop(rec) == 0
+    assert out.exists() and not (tmp_path / "job.mcap.part").exists()
+    msgs, st = read(out)
+    assert st.complete and not st.truncated
+    samples = all_samples()
+    by_type = Counter(x.type_name for x in msgs if x.topic.startswith(f"cell/{CELL}/test/"))
+    assert by_type == {name: n for name in samples}
+    for x in msgs:
+        assert x.schema_encoding == "jsonschema"
+    # Same bytes out as in, and they decode back to the same message.
+    first = {}
+    for x in msgs:
+        first.setdefault(x.type_name, x)
+    for name, msg in samples.items():
+        back = m.decode(first[name].data, type(msg))
+        assert msgspec.structs.replace(back, stamp_ns=msg.stamp_ns) == msg
+    # Sequence numbers per channel without gaps.
+    seqs: dict[str, list[int]] = {}
+    for x in msgs:
+        seqs.setdefault(x.topic, []).append(x.sequence)
+    for topic, s in seqs.items():
+        assert s == list(range(len(s))), topic
+    names = [name for name, _ in st.metadata]
+    assert "recorder" in names and "recorder_end" in names and "job" in names
+    assert any(a[0] == "plan.toml" for a in st.attachments)
+    end = dict(st.metadata)["recorder_end"]
+    assert end["dropped"] == "0"
+
+
+def test_zero_loss_at_500hz(router, tmp_path):
+    out = tmp_path / "stream.mcap"
+    rec = start_recorder(router, out)
+    run_peer("stream", router, "500", "2")
+    time.sleep(0.3)
+    procs.stop(rec)
+    msgs, _ = read(out)
+    seqs = [json.loads(x.data)["seq"] for x in msgs if x.type_name == "Heartbeat"]
+    assert seqs == list(range(1000))
+
+
+def test_sigkill_loses_at_most_one_second(router, tmp_path):
+    out = tmp_path / "killed.mcap"
+    rec = start_recorder(router, out, flush="0.5")
+    streamer = procs.spawn([sys.executable, "tests/peer.py", "stream", router, "200", "30"])
+    time.sleep(3.0)
+    t_kill = time.time_ns()
+    procs.kill(rec)
+    procs.stop(streamer)
+    part = tmp_path / "killed.mcap.part"
+    assert part.exists() and not out.exists()
+    msgs, st = read(part)
+    assert st.truncated and not st.complete
+    beats = [x for x in msgs if x.type_name == "Heartbeat"]
+    assert len(beats) > 200, "nothing of the first seconds survived"
+    seqs = [json.loads(x.data)["seq"] for x in beats]
+    assert seqs == list(range(len(seqs))), "a gap inside the readable part"
+    lost_s = (t_kill - beats[-1].log_time_ns) / 1e9
+    assert 0 <= lost_s <= 1.0, lost_s
+
+
+def test_sigterm_closes_and_renames(router, tmp_path):
+    out = tmp_path / "term.mcap"
+    rec = start_recorder(router, out)
+    rec.send_signal(signal.SIGTERM)
+    assert rec.wait(timeout=10) == 0
+    assert out.exists() and not (tmp_path / "term.mcap.part").exists()
+    _, st = read(out)
+    assert st.complete
+
+
+@pytest.mark.parametrize("cut", [0.3, 0.6, 0.9])
+def test_truncated_file_reads_up_to_last_chunk(tmp_path, cut):
+    path = tmp_path / "full.mcap"
+    sink = McapSink(path, chunk_size=4096)
+    hb = [m.Heartbeat(node="x", seq=i) for i in range(3000)]
+    for i, h in enumerate(hb):
+        sink.write("cell/c/x/heartbeat", "Heartbeat", m.encode(h), 1_000_000 + i)
+    sink.close()
+    data = path.read_bytes()
+    cutf = tmp_path / "cut.mcap"
+    cutf.write_bytes(data[: int(len(data) * cut)])
+    msgs, st = read(cutf)
+    assert st.truncated
+    seqs = [json.loads(x.data)["seq"] for x in msgs]
+    assert seqs == list(range(len(seqs)))
+    assert 0 < len(seqs) < 3000
+
+
+def test_not_an_mcap_is_bad_input(tmp_path):
+    f = tmp_path / "x.mcap"
+    f.write_text("hello")
+    with pytest.raises(BadInput, match="not an MCAP file"):
+        read(f)

@@ -7,7 +7,6 @@ import sys
 import time
 from collections import Counter
 
-import msgspec
 import procs
 import pytest
 from samples import all_samples
@@ -63,7 +62,7 @@ def test_every_type_in_and_out(router, tmp_path):
         first.setdefault(x.type_name, x)
     for name, msg in samples.items():
         back = m.decode(first[name].data, type(msg))
-        assert msgspec.structs.replace(back, stamp_ns=msg.stamp_ns) == msg
+        assert back == msg
     # Sequence numbers per channel without gaps.
     seqs: dict[str, list[int]] = {}
     for x in msgs:

@@ -129,6 +129,11 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
 
 def load(path: str | Path) -> Twin:
     """Read and verify a twin file; every problem is one BadInput naming the file."""
+    return load_with_extras(path)[0]
+
+
+def load_with_extras(path: str | Path) -> tuple[Twin, dict[str, np.ndarray]]:
+    """The verified twin and its extra arrays (DMDc baseline, singular values, ...)."""
     path = Path(path)
     where = str(path)
     raw = _read_npz(path)
@@ -150,8 +155,8 @@ def load(path: str | Path) -> Twin:
     digest = content_hash(head_raw, raw)
     if digest != stored_hash.tobytes().decode("ascii", "replace"):
         raise BadInput(where, "content hash mismatch: the file was modified or corrupted after training")
-    twin = _build(where, raw, header)
-    return twin
+    twin = _build(where, raw, {**header, "content_sha256": digest})
+    return twin, {k: raw[k] for k in twin.header["extras"]}
 
 
 def _build(where: str, raw: dict[str, np.ndarray], header: dict[str, Any]) -> Twin:
@@ -205,13 +210,8 @@ def _build(where: str, raw: dict[str, np.ndarray], header: dict[str, Any]) -> Tw
         activation=activation,
         cheb_y_mm=raw["cheb_y_mm"].astype(np.float64),
         cheb_basis=raw["cheb_basis"].astype(np.float64),
-        header={**header, "content_sha256": content_hash(_canonical_raw(header), raw) if False else None}
-        | {"extras": sorted(set(raw) - set(expected))},
+        header={**header, "extras": sorted(set(raw) - set(expected))},
     )
-
-
-def _canonical_raw(header: dict[str, Any]) -> bytes:
-    return _canonical(header)
 
 
 def _mlp_shapes(prefix: str, d_in: int, hidden: tuple[int, ...], d_out: int) -> dict[str, tuple[int, ...]]:
@@ -223,13 +223,6 @@ def _mlp_shapes(prefix: str, d_in: int, hidden: tuple[int, ...], d_out: int) -> 
         shapes[names[2 * i + 1]] = (dims[i + 1],)
     shapes[names[-1]] = (d_out, d_in)
     return shapes
-
-
-def load_extras(path: str | Path) -> dict[str, np.ndarray]:
-    """The verified file's extra arrays (DMDc baseline, singular values, ...)."""
-    twin = load(path)  # verifies hash first
-    raw = _read_npz(Path(path))
-    return {k: raw[k] for k in twin.header.get("extras", [])}
 
 
 def file_hash(path: str | Path) -> str:
@@ -244,7 +237,7 @@ def export_plain(twin: Twin, out: str | Path, extras: Mapping[str, np.ndarray] |
     """A plain npz (no header/hash arrays) for other tools: arrays plus the header as a JSON string."""
     arrays = twin_arrays(twin)
     arrays.update({k: np.asarray(v, dtype=np.float64) for k, v in (extras or {}).items()})
-    header = {k: v for k, v in twin.header.items() if k != "extras"}
+    header = {k: v for k, v in twin.header.items() if k not in ("extras", "arrays", _HASH)}
     arrays["header_json"] = np.array(json.dumps(header, sort_keys=True))  # a unicode scalar: loads without pickle
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

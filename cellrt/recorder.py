@@ -32,9 +32,8 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from cellrt import __version__
+from cellrt import __version__, topics
 from cellrt import messages as m
-from cellrt import topics
 from cellrt.bus import Bus, Received
 
 log = logging.getLogger("cellrt.recorder")

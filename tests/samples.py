@@ -16,7 +16,7 @@ def all_samples() -> dict[str, m.Message]:
     markers = [m.Marker(label=f"T{i}L", position_mm=[1.0 * i, 2.0, 3.0]) for i in range(1, 9)]
     out = [
         tp,
-        m.RobotState(**S, 
+        m.RobotState(**S,
             tcp_pose=[0.1, 0.2, 0.3, 0.0, 3.14, 0.0],
             joints=[0.0] * 6,
             tcp_force=[1.0, 2.0, 30.0, 0.0, 0.0, 0.0],

@@ -1,0 +1,80 @@
+"""Child processes for the benchmarks: a router, a recorder, and bus peers, always stopped."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+
+
+def stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGTERM)
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    if p.stdout:
+        p.stdout.close()
+
+
+def wait_listening(ep: str, timeout: float = 10.0) -> None:
+    host, port = ep.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((host, int(port))) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"router did not come up on {ep}")
+
+
+@contextlib.contextmanager
+def router() -> Iterator[str]:
+    ep = free_endpoint()
+    p = spawn("-m", "cellrt.cli", "router", "--bus", ep)
+    try:
+        wait_listening(ep)
+        yield ep
+    finally:
+        stop(p)
+
+
+@contextlib.contextmanager
+def children(*procs: subprocess.Popen) -> Iterator[tuple[subprocess.Popen, ...]]:
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            stop(p)
+
+
+def percentile(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    if not s:
+        return float("nan")
+    i = min(len(s) - 1, max(0, round(q / 100 * (len(s) - 1))))
+    return s[i]

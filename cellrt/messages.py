@@ -277,7 +277,15 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     )
 }
 
-_encoder = msgspec.json.Encoder()
+def _enc_hook(obj: Any) -> Any:
+    # numpy scalars and arrays are what the twin and planner produce; send them as plain numbers.
+    tolist = getattr(obj, "tolist", None)
+    if tolist is not None:
+        return tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
 _decoders: dict[type, msgspec.json.Decoder] = {}
 
 
@@ -290,10 +298,10 @@ def _decoder(cls: type[Message]) -> msgspec.json.Decoder:
 
 def _check_finite(obj: Any, path: str) -> None:
     """NaN and infinities never travel: JSON would turn them into null far from their cause."""
-    if isinstance(obj, float):
-        if not math.isfinite(obj):
+    if isinstance(obj, float) or type(obj).__module__ == "numpy" and getattr(obj, "ndim", 1) == 0:
+        if not math.isfinite(float(obj)):
             raise BadInput(path, f"{obj} is not a finite number")
-    elif isinstance(obj, list):
+    elif isinstance(obj, list) or type(obj).__module__ == "numpy":
         for i, v in enumerate(obj):
             _check_finite(v, f"{path}[{i}]")
     elif isinstance(obj, dict):

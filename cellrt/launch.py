@@ -1,0 +1,103 @@
+"""Start the processes of a job (router, recorder, fake cell) and always stop them.
+
+Children run in their own process groups so a Ctrl-C in the terminal reaches
+the runtime first: it stops the arm and closes the log in order, then stops the
+children (SIGTERM, then SIGKILL after a grace period). Nothing is left behind,
+also when the runtime itself fails: `ProcessGroup` is a context manager and an
+atexit hook stops anything still running.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("cellrt.launch")
+_groups: list[ProcessGroup] = []
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path | None
+
+
+class ProcessGroup:
+    def __init__(self, log_dir: Path | None = None) -> None:
+        self.children: list[Child] = []
+        self.log_dir = log_dir
+        _groups.append(self)
+
+    def start(self, name: str, args: list[str], env: dict[str, str] | None = None) -> Child:
+        out: int | object = subprocess.DEVNULL
+        log_path = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            log_path = self.log_dir / f"{name}.log"
+            out = open(log_path, "wb")  # noqa: SIM115 - handed to the child
+        proc = subprocess.Popen(
+            [sys.executable, *args],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+        )
+        if log_path is not None:
+            out.close()  # type: ignore[union-attr]
+        child = Child(name, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def start_cellrt(self, name: str, *args: str) -> Child:
+        return self.start(name, ["-m", "cellrt.cli", *args])
+
+    def dead(self) -> list[Child]:
+        return [c for c in self.children if c.proc.poll() is not None]
+
+    def tail(self, child: Child, lines: int = 5) -> str:
+        if child.log_path is None or not child.log_path.exists():
+            return ""
+        text = child.log_path.read_text(errors="replace").strip().splitlines()
+        return " | ".join(text[-lines:])
+
+    def stop(self, names: list[str] | None = None, grace_s: float = 5.0) -> None:
+        """SIGTERM the chosen children (default all, newest first), SIGKILL what does not end in time."""
+        targets = [c for c in reversed(self.children) if names is None or c.name in names]
+        for c in targets:
+            if c.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGCONT)  # a stopped (hung) child cannot act on SIGTERM
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for c in targets:
+            try:
+                c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s: killing it", c.name, grace_s)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                c.proc.wait()
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+        if self in _groups:
+            _groups.remove(self)
+
+
+@atexit.register
+def _stop_all() -> None:
+    for g in list(_groups):
+        g.stop(grace_s=2.0)

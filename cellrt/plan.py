@@ -1,0 +1,206 @@
+"""Job plans: TOML -> validated, typed config. Every error names the file, the key and what was expected.
+
+A plan says what to make (target shape), with what (twin file, MPC weights,
+envelope), how far to go (max cycles, tolerance), how long each state may take,
+and, for dry runs, how the fake cell behaves (`[fake]`). Two kinds:
+
+- `mpc`: the closed loop of the paper (measure, update twin, plan, form).
+- `sequence`: open loop, a given list of toolpaths per part (the DOE).
+
+Paths in a plan (the twin file) are relative to the plan file.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+from cellrt.errors import BadInput
+from cellrt.machine import DEFAULT_TIMEOUTS_S
+from cellrt.messages import N_TOOLPATH, N_TRACKERS
+
+PosFloat = Annotated[float, Meta(gt=0)]
+Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+
+
+class _S(Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class JobSection(_S):
+    name: Name
+    cell_id: Name = "cell1"
+    kind: Literal["mpc", "sequence"] = "mpc"
+    max_cycles: Annotated[int, Meta(ge=1, le=100)] = 6
+    tolerance_mm: PosFloat = 1.5
+    twin: str = ""
+    description: str = ""
+
+
+class TargetSection(_S):
+    deflection_mm: Annotated[list[float], Meta(min_length=N_TRACKERS, max_length=N_TRACKERS)] | None = None
+    curve: str | None = None
+    scale_mm: float = 1.0
+
+
+class AdaptationSection(_S):
+    enabled: bool = True
+    forgetting: Annotated[float, Meta(gt=0, le=1)] = 0.9
+    p0: PosFloat = 0.001
+    error_trigger_mm: PosFloat = 3.0
+    stagnation_mm: PosFloat = 3.0
+    max_p_trace: PosFloat = 1.0
+
+
+class MpcSection(_S):
+    horizon: Annotated[int, Meta(ge=1, le=30)] = 6
+    q_lifted: Annotated[float, Meta(ge=0)] = 1.0
+    q_reduced: Annotated[list[Annotated[float, Meta(ge=0)]], Meta(min_length=1)] = [20.0, 10.0, 10.0, 1.0]
+    terminal_scale: Annotated[float, Meta(ge=0)] = 0.1
+    r: Annotated[float, Meta(gt=0)] = 1e-5
+    coeff_min_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = [-60.0, -60.0, -60.0, -60.0, -60.0]
+    coeff_max_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = [60.0, 60.0, 60.0, 60.0, 60.0]
+    end_margin_mm: Annotated[float, Meta(ge=0)] = 0.5
+    max_change_mm: PosFloat | None = None
+
+
+class EnvelopeSection(_S):
+    z_min_mm: float = -40.0
+    z_max_mm: float = 10.0
+
+
+class MotionSection(_S):
+    force_limit_n: PosFloat = 400.0
+    capture_frames: Annotated[int, Meta(ge=1, le=1000)] = 10
+    max_model_error_mm: PosFloat | None = None
+
+
+class SequencePart(_S):
+    part: Annotated[int, Meta(ge=0)]
+    toolpaths_mm: list[Annotated[list[float], Meta(min_length=N_TOOLPATH, max_length=N_TOOLPATH)]]
+
+
+class Plan(_S):
+    job: JobSection
+    target: TargetSection = TargetSection()
+    adaptation: AdaptationSection = AdaptationSection()
+    mpc: MpcSection = MpcSection()
+    envelope: EnvelopeSection = EnvelopeSection()
+    motion: MotionSection = MotionSection()
+    timeouts: dict[str, PosFloat] = {}
+    fake: dict[str, Any] = {}
+    doe: dict[str, Any] = {}
+    sequence: list[SequencePart] = []
+
+    # Filled by load(): where the plan came from and its exact text (stored in the log).
+    path: str = ""
+    text: str = ""
+
+    @property
+    def twin_path(self) -> Path:
+        p = Path(self.job.twin)
+        return p if p.is_absolute() else Path(self.path).parent / p
+
+    def state_timeouts(self) -> dict[str, float]:
+        t = dict(DEFAULT_TIMEOUTS_S)
+        t.update(self.timeouts)
+        return t
+
+
+def named_curve(name: str, scale_mm: float, where: str) -> list[float]:
+    """Named targets: smooth bends that grow toward the free end (tracker 8), in mm."""
+    from cellrt.geometry import named_target
+
+    try:
+        return [float(v) for v in named_target(name, scale_mm)]
+    except KeyError:
+        raise BadInput(where, f"unknown curve {name!r}") from None
+
+
+def _finite(obj: Any, path: str, where: str) -> None:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise BadInput(f"{where}: {path}", f"{obj} is not a finite number")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite(v, f"{path}.{k}" if path else str(k), where)
+    if isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _finite(v, f"{path}[{i}]", where)
+
+
+def _key_path(msg: str) -> tuple[str, str]:
+    """msgspec says '... - at `$.job.max_cycles`': split that into (problem, key)."""
+    if " - at `$" in msg:
+        problem, _, rest = msg.partition(" - at `$")
+        return problem, rest.rstrip("`").lstrip(".")
+    return msg, ""
+
+
+def loads(text: str, where: str = "plan") -> Plan:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise BadInput(where, f"not valid TOML: {e}") from None
+    _finite(raw, "", where)
+    try:
+        plan = msgspec.convert(raw, Plan)
+    except msgspec.ValidationError as e:
+        problem, key = _key_path(str(e))
+        raise BadInput(f"{where}: {key}" if key else where, problem) from None
+    _check(plan, where)
+    return plan
+
+
+def load(path: str | Path) -> Plan:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise BadInput(str(p), "plan file not found") from None
+    except (IsADirectoryError, UnicodeDecodeError) as e:
+        raise BadInput(str(p), f"cannot read the plan: {e}") from None
+    plan = loads(text, str(p))
+    plan.path = str(p)
+    plan.text = text
+    return plan
+
+
+def _check(plan: Plan, where: str) -> None:
+    """Cross-field rules msgspec cannot say."""
+    t, e, mpc = plan.target, plan.envelope, plan.mpc
+    if plan.job.kind == "mpc":
+        if (t.deflection_mm is None) == (t.curve is None):
+            raise BadInput(f"{where}: target", "give exactly one of deflection_mm (8 values, mm) or curve (a name)")
+        if t.curve is not None:
+            t.deflection_mm = named_curve(t.curve, t.scale_mm, f"{where}: target.curve")
+        if any(abs(v) > 200.0 for v in t.deflection_mm or []):
+            raise BadInput(f"{where}: target.deflection_mm", "values beyond +-200 mm are out of reach of a 304.8 mm strip")
+        if not plan.job.twin:
+            raise BadInput(f"{where}: job.twin", "an mpc job needs a twin file")
+    else:
+        if not plan.sequence:
+            raise BadInput(f"{where}: sequence", "a sequence job needs at least one [[sequence]] part")
+        for i, part in enumerate(plan.sequence):
+            if not part.toolpaths_mm:
+                raise BadInput(f"{where}: sequence[{i}].toolpaths_mm", "expected at least one toolpath")
+            for j, tp in enumerate(part.toolpaths_mm):
+                lo, hi = min(tp), max(tp)
+                if lo < e.z_min_mm or hi > e.z_max_mm:
+                    raise BadInput(
+                        f"{where}: sequence[{i}].toolpaths_mm[{j}]",
+                        f"z from {lo:.2f} to {hi:.2f} mm leaves the envelope [{e.z_min_mm}, {e.z_max_mm}] mm",
+                    )
+    if not e.z_min_mm < e.z_max_mm:
+        raise BadInput(f"{where}: envelope", f"z_min_mm ({e.z_min_mm}) must be below z_max_mm ({e.z_max_mm})")
+    if not e.z_min_mm <= 0.0 <= e.z_max_mm:
+        raise BadInput(f"{where}: envelope", "every toolpath starts at z = 0, so the envelope must contain 0")
+    if any(lo >= hi for lo, hi in zip(mpc.coeff_min_mm, mpc.coeff_max_mm, strict=True)):
+        raise BadInput(f"{where}: mpc.coeff_min_mm", "each minimum must be below its maximum in mpc.coeff_max_mm")
+    unknown = sorted(set(plan.timeouts) - set(DEFAULT_TIMEOUTS_S))
+    if unknown:
+        raise BadInput(f"{where}: timeouts.{unknown[0]}", f"not a state with a timeout (known: {', '.join(DEFAULT_TIMEOUTS_S)})")

@@ -1,0 +1,89 @@
+"""The whole fake cell as processes: the world (plant owner) and the fake arm, Vicon and gripper drivers."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cellrt import topics
+from cellrt.bus import Bus, BusConfig
+from cellrt.errors import CellrtError
+from cellrt.launch import ProcessGroup
+
+NODES = ("plant", *topics.DRIVERS)
+
+
+@dataclass
+class FakeCellConfig:
+    endpoint: str
+    cell_id: str = "cell1"
+    params: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    coupon: int = 0
+    speed: float = 0.0
+    z_limits_mm: tuple[float, float] = (-60.0, 20.0)
+
+
+def start(group: ProcessGroup, cfg: FakeCellConfig, timeout_s: float = 20.0) -> list[str]:
+    """Start the four processes and wait until each holds its liveliness token."""
+    common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id, "--speed", str(cfg.speed)]
+    group.start(
+        "plant",
+        ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed", str(cfg.seed),
+         "--coupon", str(cfg.coupon)],
+    )
+    zlim = ["--z-min", str(cfg.z_limits_mm[0]), "--z-max", str(cfg.z_limits_mm[1])]
+    group.start("arm", ["-m", "fakes.run", "arm", *common, *zlim])
+    group.start("vicon", ["-m", "fakes.run", "vicon", *common])
+    group.start("gripper", ["-m", "fakes.run", "gripper", *common])
+    with Bus(BusConfig.client(cfg.endpoint), cfg.cell_id, "launcher") as bus:
+        missing = bus.wait_for(set(NODES), timeout_s)
+    if missing:
+        dead = {c.name: group.tail(c) for c in group.dead()}
+        detail = "; ".join(f"{k}: {v}" for k, v in dead.items() if v)
+        raise CellrtError(f"fake cell did not come up: {', '.join(sorted(missing))} not alive" + (f" ({detail})" if detail else ""))
+    return list(NODES)
+
+
+def up(endpoint: str, cell_id: str, plan_path: str | None, seed: int, speed: float, log_dir: Path) -> int:
+    """`cellrt fake-cell up`: a router and the fake cell, until Ctrl-C."""
+    from cellrt.bus import terminate_on_signals
+    from cellrt.launch import ProcessGroup
+
+    params: dict[str, Any] = {}
+    z_limits = (-60.0, 20.0)
+    if plan_path:
+        from cellrt.plan import load
+
+        plan = load(plan_path)
+        params, cell_id = dict(plan.fake), plan.job.cell_id
+        params.pop("speed", None)
+    with terminate_on_signals() as stop, ProcessGroup(log_dir) as group:
+        start_router(group, endpoint)
+        start(group, FakeCellConfig(endpoint, cell_id, params, seed, 0, speed, z_limits))
+        print(f"fake cell {cell_id} up on {endpoint} (Ctrl-C to stop)", flush=True)
+        while not stop.wait(0.5):
+            dead = group.dead()
+            if dead:
+                raise CellrtError(f"{dead[0].name} exited: {group.tail(dead[0])}")
+    return 0
+
+
+def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 10.0) -> None:
+    import socket
+    import time
+
+    group.start_cellrt("router", "router", "--bus", endpoint)
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((host, int(port))) == 0:
+                return
+        dead = group.dead()
+        if dead:
+            raise CellrtError(f"the bus router exited: {group.tail(dead[0])}")
+        time.sleep(0.05)
+    raise CellrtError(f"the bus router did not listen on {endpoint} within {timeout_s:.0f} s")

@@ -1,0 +1,51 @@
+"""The main of each fake-cell process: `python -m fakes.run NODE --bus EP --cell-id ID ...`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from cellrt import topics
+from cellrt.bus import Bus, BusConfig, terminate_on_signals
+from cellrt.log import setup_logging
+from drivers.node import run_node
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fakes.run")
+    p.add_argument("node", choices=["world", "arm", "vicon", "gripper"])
+    p.add_argument("--bus", required=True)
+    p.add_argument("--cell-id", default="cell1")
+    p.add_argument("--speed", type=float, default=0.0)
+    p.add_argument("--params", default="{}", help="plant parameters as JSON (world)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--coupon", type=int, default=0)
+    p.add_argument("--z-min", type=float, default=-60.0)
+    p.add_argument("--z-max", type=float, default=20.0)
+    a = p.parse_args(argv)
+    setup_logging()
+    node = "plant" if a.node == "world" else a.node
+    bus = Bus(BusConfig.client(a.bus), a.cell_id, node)
+    if a.node == "world":
+        from fakes.plant import PlantParams
+        from fakes.world import World, serve
+
+        params = PlantParams.from_dict(json.loads(a.params), "[fake]")
+        with terminate_on_signals() as stop, bus:
+            serve(bus, World(params, a.seed, a.coupon), stop)
+        return 0
+    from fakes.backends import FakeArm, FakeGripper, FakeVicon
+
+    if a.node == "arm":
+        return run_node(bus, lambda n: FakeArm(n, bus, a.speed, (a.z_min, a.z_max)), state_topic=topics.ARM_STATE,
+                        state_period_s=0.02)
+    if a.node == "vicon":
+        return run_node(bus, lambda n: FakeVicon(n, bus, a.speed), state_topic=topics.VICON_FRAME, state_period_s=0.1)
+    return run_node(bus, lambda n: FakeGripper(n, bus, a.speed), state_topic=topics.GRIPPER_STATE, state_period_s=0.1)
+
+
+if __name__ == "__main__":
+    logging.captureWarnings(True)
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The fake world: the one process that owns the surrogate plant.
+
+The physical world couples the robot and the camera through the strip: the arm
+forms it, the gripper holds or frees it, the Vicon sees it. In the fake cell the
+strip lives here, and the fake drivers reach it over the bus (queries on
+`cell/<id>/plant/cmd`), just as the real drivers reach the real strip only
+through their devices. So each fake driver is still its own process that can be
+killed or hung on its own.
+
+Plant actions: `form` (toolpath -> one forward+return cycle), `frames` (K marker
+frames), `hold` (which ends the gripper holds), `new_coupon`, `state`.
+These are not device contracts; only the fake backends use them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from cellrt import messages as m
+from cellrt.bus import Bus
+from fakes.plant import Plant, PlantParams
+
+log = logging.getLogger("cellrt.fake.world")
+
+NODE = "plant"
+# The wheel pinches the strip: a roughly constant normal force, plus the strip's bending stiffness.
+PINCH_FORCE_N = 150.0
+BEND_STIFFNESS_N_PER_MM = 0.8
+
+
+class World:
+    def __init__(self, params: PlantParams, seed: int, coupon: int = 0) -> None:
+        self.params = params
+        self.seed = seed
+        self._lock = threading.Lock()
+        self._new(coupon)
+
+    def _new(self, coupon: int) -> None:
+        self.coupon = coupon
+        self.plant = Plant(self.params, seed=self.seed, coupon=coupon)
+        # Measurement noise has its own stream so the number of captures never changes the strip.
+        self.rng = np.random.default_rng([self.seed, coupon, 0x51C0])
+        self.reference_closed = False
+        self.free_closed = False
+
+    def handle(self, cmd: m.Command) -> m.Reply:
+        with self._lock:
+            try:
+                result = self._do(cmd)
+            except (ValueError, KeyError) as e:
+                return m.Reply(job_id=cmd.job_id, seq=cmd.seq, status="refused", reason=str(e))
+        return m.Reply(job_id=cmd.job_id, seq=cmd.seq, status="done", result=result)
+
+    def _do(self, cmd: m.Command) -> dict[str, Any]:
+        if cmd.action == "form":
+            if cmd.toolpath is None:
+                raise ValueError("form needs a toolpath")
+            z = np.asarray(cmd.toolpath.z_mm, dtype=float)
+            self.plant.run_cycle(z)
+            peak = float(np.max(np.abs(z)))
+            return {"cycle": self.plant.cycle, "max_force_n": PINCH_FORCE_N + BEND_STIFFNESS_N_PER_MM * peak}
+        if cmd.action == "frames":
+            k = int(cmd.args.get("frames", 1))
+            if not 1 <= k <= 1000:
+                raise ValueError(f"frames must be 1..1000, got {k}")
+            out = []
+            for _ in range(k):
+                out.append([[label, [float(v) for v in xyz], occ] for label, xyz, occ in self.plant.markers(self.rng)])
+            return {"frames": out}
+        if cmd.action == "hold":
+            self.reference_closed = bool(cmd.args.get("reference", self.reference_closed))
+            self.free_closed = bool(cmd.args.get("free", self.free_closed))
+            return {"reference_closed": self.reference_closed, "free_closed": self.free_closed}
+        if cmd.action == "new_coupon":
+            self._new(int(cmd.args.get("coupon", self.coupon + 1)))
+            return {"coupon": self.coupon}
+        if cmd.action == "state":
+            return {"cycle": self.plant.cycle, "coupon": self.coupon, "deflection_mm": self.plant.deflection_mm().tolist()}
+        raise KeyError(f"unknown plant action {cmd.action!r}")
+
+
+def serve(bus: Bus, world: World, stop: threading.Event) -> None:
+    bus.serve(NODE, world.handle, threaded=False)
+    bus.declare_alive()
+    log.info("fake world up: coupon %d, seed %d", world.coupon, world.seed)
+    while not stop.wait(0.2):
+        pass
+
+
+class PlantLink:
+    """What a fake backend uses to reach the world: numbered commands with deadlines."""
+
+    def __init__(self, bus: Bus, owner: str) -> None:
+        self.bus = bus
+        self.job_id = f"fake-{owner}"
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def call(self, action: str, timeout_s: float = 5.0, toolpath: m.Toolpath | None = None, **args: Any) -> dict[str, Any]:
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        cmd = m.Command(
+            job_id=self.job_id,
+            seq=seq,
+            deadline_ns=time.time_ns() + int(timeout_s * 1e9),
+            action=action,
+            toolpath=toolpath,
+            args=args,
+        )
+        rep = self.bus.request(NODE, cmd, timeout_s=timeout_s)
+        if not rep.ok:
+            raise RuntimeError(f"plant {action}: {rep.reason}")
+        return rep.result

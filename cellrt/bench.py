@@ -21,6 +21,7 @@ from cellrt.errors import BadInput
 BENCHMARKS: dict[str, str] = {
     "bus": "cellrt.benchmarks.bus",
     "recorder": "cellrt.benchmarks.recorder",
+    "plant": "cellrt.benchmarks.plant",
 }
 
 

@@ -22,6 +22,7 @@ from cellrt import __version__
 _COMMAND_MODULES: tuple[str, ...] = (
     "cellrt.bus_commands",
     "cellrt.bench_commands",
+    "cellrt.doe_commands",
 )
 
 

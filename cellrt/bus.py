@@ -267,16 +267,45 @@ class Bus:
 
     # --- commands ------------------------------------------------------------------
 
-    def request(self, node: str, cmd: m.Command, timeout_s: float | None = None) -> m.Reply:
-        """Send a command to a node and wait for its reply, at most until the command's deadline."""
+    def request(
+        self,
+        node: str,
+        cmd: m.Command,
+        timeout_s: float | None = None,
+        cancel: threading.Event | None = None,
+    ) -> m.Reply:
+        """Send a command to a node and wait for its reply, at most until the command's deadline.
+
+        `cancel` ends the wait early (the runtime sets it on a fault, so it never waits out
+        a long motion's deadline on a device that has died).
+        """
         key = topics.command_key(self.cell_id, node)
         if timeout_s is None:
             timeout_s = max(0.001, (cmd.deadline_ns - time.time_ns()) / 1e9)
-        replies = self.session.get(
-            key, payload=m.encode(cmd), attachment=b"Command", encoding=JSON, timeout=timeout_s
+        done = threading.Event()
+        replies: list[zenoh.Reply] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            replies.append(reply)
+            done.set()
+
+        self.session.get(
+            key,
+            zenoh.handlers.Callback(on_reply, done.set),
+            payload=m.encode(cmd),
+            attachment=b"Command",
+            encoding=JSON,
+            timeout=timeout_s,
         )
+        t0 = time.monotonic()
+        limit = t0 + timeout_s + 1.0  # zenoh ends the query at timeout_s; this is a backstop
+        while not done.wait(0.02 if cancel is not None else 0.25):
+            if cancel is not None and cancel.is_set():
+                raise BusError(f"gave up waiting for {node} to {cmd.action!r}: cancelled")
+            if time.monotonic() > limit:
+                break
         errors: list[str] = []
-        for reply in replies:
+        for reply in list(replies):
             if reply.ok is None:
                 errors.append(reply.err.payload.to_bytes().decode(errors="replace"))
                 continue
@@ -285,6 +314,9 @@ class Bus:
                 raise BadInput(f"reply from {node}", f"answers job {rep.job_id} #{rep.seq}, asked {cmd.job_id} #{cmd.seq}")
             return rep
         detail = f": {errors[0]}" if errors else ""
+        waited = time.monotonic() - t0
+        if waited < timeout_s - 0.05:
+            raise BusError(f"no reply from {node} to {cmd.action!r}: the query ended after {waited:.2f} s (is {node} running?){detail}")
         raise BusError(f"no reply from {node} to {cmd.action!r} within {timeout_s:.2f} s{detail}")
 
     def serve(self, node: str, handler: Callable[[m.Command], m.Reply | None], *, threaded: bool = True) -> Any:

@@ -32,11 +32,18 @@ class DeviceError(JobFault):
 class Commander:
     """Builds commands (job id, seq, deadline) and sends them; one per job."""
 
-    def __init__(self, bus: Bus, job_id: str) -> None:
+    def __init__(self, bus: Bus, job_id: str, cancel: threading.Event | None = None, seq_start: int = 1) -> None:
         self.bus = bus
         self.job_id = job_id
-        self._seq = itertools.count(1)
+        self.cancel = cancel
+        self._seq = itertools.count(seq_start)
         self._lock = threading.Lock()
+
+    def without_cancel(self) -> Commander:
+        """The same job and sequence, for the commands that must go out after a cancel (stop, disarm)."""
+        other = Commander(self.bus, self.job_id)
+        other._seq, other._lock = self._seq, self._lock
+        return other
 
     def command(self, action: str, timeout_s: float, toolpath: m.Toolpath | None = None, **args: Any) -> m.Command:
         with self._lock:
@@ -54,7 +61,8 @@ class Commander:
         cmd = self.command(action, timeout_s, toolpath, **args)
         self.bus.publish(topics.RUNTIME_COMMAND, cmd)
         try:
-            rep = self.bus.request(node, cmd, timeout_s=timeout_s)
+            # A stop is never cancelled: it is what a cancel is for.
+            rep = self.bus.request(node, cmd, timeout_s=timeout_s, cancel=None if action == c.STOP else self.cancel)
         except BusError as e:
             raise DeviceError(node, action, str(e)) from None
         except BadInput as e:
@@ -90,10 +98,10 @@ class ArmClient(DeviceClient):
     def home(self, timeout_s: float) -> dict[str, Any]:
         return self.cmd.send(self.node, c.ARM_HOME, timeout_s).result
 
-    def run_toolpath(self, toolpath: m.Toolpath, timeout_s: float, force_limit_n: float) -> dict[str, Any]:
-        return self.cmd.send(
-            self.node, c.ARM_RUN_TOOLPATH, timeout_s, toolpath=toolpath, force_limit_n=force_limit_n
-        ).result
+    def run_toolpath(self, toolpath: m.Toolpath, timeout_s: float, force_limit_n: float, direction: str) -> dict[str, Any]:
+        """One pass along the toolpath: `forward` (stream) or `return`."""
+        args = {"force_limit_n": force_limit_n, "pass": direction}
+        return self.cmd.send(self.node, c.ARM_RUN_TOOLPATH, timeout_s, toolpath=toolpath, **args).result
 
 
 class ViconClient(DeviceClient):

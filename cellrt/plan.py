@@ -32,7 +32,7 @@ class _S(Struct, forbid_unknown_fields=True, kw_only=True):
     pass
 
 
-class JobSection(_S):
+class JobSection(_S, kw_only=True):
     name: Name
     cell_id: Name = "cell1"
     kind: Literal["mpc", "sequence"] = "mpc"
@@ -42,13 +42,13 @@ class JobSection(_S):
     description: str = ""
 
 
-class TargetSection(_S):
+class TargetSection(_S, kw_only=True):
     deflection_mm: Annotated[list[float], Meta(min_length=N_TRACKERS, max_length=N_TRACKERS)] | None = None
     curve: str | None = None
     scale_mm: float = 1.0
 
 
-class AdaptationSection(_S):
+class AdaptationSection(_S, kw_only=True):
     enabled: bool = True
     forgetting: Annotated[float, Meta(gt=0, le=1)] = 0.9
     p0: PosFloat = 0.001
@@ -57,42 +57,43 @@ class AdaptationSection(_S):
     max_p_trace: PosFloat = 1.0
 
 
-class MpcSection(_S):
+class MpcSection(_S, kw_only=True):
     horizon: Annotated[int, Meta(ge=1, le=30)] = 6
     q_lifted: Annotated[float, Meta(ge=0)] = 1.0
-    q_reduced: Annotated[list[Annotated[float, Meta(ge=0)]], Meta(min_length=1)] = [20.0, 10.0, 10.0, 1.0]
+    q_reduced: Annotated[list[Annotated[float, Meta(ge=0)]], Meta(min_length=1)] = msgspec.field(default_factory=lambda: [20.0, 10.0, 10.0, 1.0])
     terminal_scale: Annotated[float, Meta(ge=0)] = 0.1
     r: Annotated[float, Meta(gt=0)] = 1e-5
-    coeff_min_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = [-60.0, -60.0, -60.0, -60.0, -60.0]
-    coeff_max_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = [60.0, 60.0, 60.0, 60.0, 60.0]
+    coeff_min_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [-60.0] * 5)
+    coeff_max_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [60.0] * 5)
     end_margin_mm: Annotated[float, Meta(ge=0)] = 0.5
     max_change_mm: PosFloat | None = None
 
 
-class EnvelopeSection(_S):
+class EnvelopeSection(_S, kw_only=True):
     z_min_mm: float = -40.0
     z_max_mm: float = 10.0
 
 
-class MotionSection(_S):
+class MotionSection(_S, kw_only=True):
     force_limit_n: PosFloat = 400.0
     capture_frames: Annotated[int, Meta(ge=1, le=1000)] = 10
     max_model_error_mm: PosFloat | None = None
 
 
-class SequencePart(_S):
+class SequencePart(_S, kw_only=True):
     part: Annotated[int, Meta(ge=0)]
+    base: list[int] = []
     toolpaths_mm: list[Annotated[list[float], Meta(min_length=N_TOOLPATH, max_length=N_TOOLPATH)]]
 
 
-class Plan(_S):
+class Plan(_S, kw_only=True):
     job: JobSection
-    target: TargetSection = TargetSection()
-    adaptation: AdaptationSection = AdaptationSection()
-    mpc: MpcSection = MpcSection()
-    envelope: EnvelopeSection = EnvelopeSection()
-    motion: MotionSection = MotionSection()
-    timeouts: dict[str, PosFloat] = {}
+    target: TargetSection = msgspec.field(default_factory=TargetSection)
+    adaptation: AdaptationSection = msgspec.field(default_factory=AdaptationSection)
+    mpc: MpcSection = msgspec.field(default_factory=MpcSection)
+    envelope: EnvelopeSection = msgspec.field(default_factory=EnvelopeSection)
+    motion: MotionSection = msgspec.field(default_factory=MotionSection)
+    timeouts: dict[str, Any] = {}
     fake: dict[str, Any] = {}
     doe: dict[str, Any] = {}
     sequence: list[SequencePart] = []
@@ -114,7 +115,7 @@ class Plan(_S):
 
 def named_curve(name: str, scale_mm: float, where: str) -> list[float]:
     """Named targets: smooth bends that grow toward the free end (tracker 8), in mm."""
-    from cellrt.geometry import named_target
+    from cellrt.targets import named_target
 
     try:
         return [float(v) for v in named_target(name, scale_mm)]
@@ -135,10 +136,15 @@ def _finite(obj: Any, path: str, where: str) -> None:
 
 def _key_path(msg: str) -> tuple[str, str]:
     """msgspec says '... - at `$.job.max_cycles`': split that into (problem, key)."""
+    problem, key = msg, ""
     if " - at `$" in msg:
         problem, _, rest = msg.partition(" - at `$")
-        return problem, rest.rstrip("`").lstrip(".")
-    return msg, ""
+        key = rest.rstrip("`").lstrip(".")
+    if problem.startswith("Object contains unknown field `"):
+        name = problem.split("`")[1]
+        key = f"{key}.{name}" if key else name
+        problem = "unknown key"
+    return problem, key
 
 
 def loads(text: str, where: str = "plan") -> Plan:
@@ -201,6 +207,8 @@ def _check(plan: Plan, where: str) -> None:
         raise BadInput(f"{where}: envelope", "every toolpath starts at z = 0, so the envelope must contain 0")
     if any(lo >= hi for lo, hi in zip(mpc.coeff_min_mm, mpc.coeff_max_mm, strict=True)):
         raise BadInput(f"{where}: mpc.coeff_min_mm", "each minimum must be below its maximum in mpc.coeff_max_mm")
-    unknown = sorted(set(plan.timeouts) - set(DEFAULT_TIMEOUTS_S))
-    if unknown:
-        raise BadInput(f"{where}: timeouts.{unknown[0]}", f"not a state with a timeout (known: {', '.join(DEFAULT_TIMEOUTS_S)})")
+    for state, value in plan.timeouts.items():
+        if state not in DEFAULT_TIMEOUTS_S:
+            raise BadInput(f"{where}: timeouts.{state}", f"not a state with a timeout (known: {', '.join(DEFAULT_TIMEOUTS_S)})")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+            raise BadInput(f"{where}: timeouts.{state}", f"expected a number of seconds > 0, got {value!r}")

@@ -61,7 +61,7 @@ def test_query_with_deadline_reply_and_timeout(router):
         assert time.monotonic() - t0 < 1.5
         # Nobody serves this node: an error at once, not a wait for the deadline.
         t0 = time.monotonic()
-        with pytest.raises(BusError, match="no reply from vicon"):
+        with pytest.raises(BusError, match=r"no reply from vicon to 'capture': the query ended after .* \(is vicon running\?\)"):
             bus.request("vicon", cmd("capture", seq=4, deadline_s=3.0))
         assert time.monotonic() - t0 < 2.0
 

@@ -1,0 +1,58 @@
+"""Job plans: the shipped ones load; every malformed one is one line naming the file and key."""
+
+from pathlib import Path
+
+import pytest
+
+from cellrt import plan as planlib
+from cellrt.errors import BadInput
+
+ROOT = Path(__file__).resolve().parent.parent
+GOOD = (ROOT / "plans" / "large-deformation.toml").read_text()
+
+
+@pytest.mark.parametrize("name", ["large-deformation", "moderate-deformation", "doe"])
+def test_shipped_plans_load(name):
+    p = planlib.load(ROOT / "plans" / f"{name}.toml")
+    assert p.job.name == name
+    if p.job.kind == "mpc":
+        assert len(p.target.deflection_mm) == 8 and p.twin_path.name.endswith(".twin.npz")
+    else:
+        assert len(p.sequence) == 80 and all(len(s.toolpaths_mm) == 6 for s in p.sequence)
+
+
+def test_named_curve_becomes_eight_values():
+    p = planlib.loads(GOOD, "x.toml")
+    assert p.target.deflection_mm[-1] == pytest.approx(-60.0, abs=1e-6)
+    assert p.target.deflection_mm[0] == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "old, new, key, fragment",
+    [
+        ("max_cycles = 6", 'max_cycles = "six"', "job.max_cycles", "Expected `int`"),
+        ("max_cycles = 6", "max_cycles = 0", "job.max_cycles", ">= 1"),
+        ("tolerance_mm = 1.5", "tolerance_mm = nan", "job.tolerance_mm", "not a finite number"),
+        ('curve = "arc"', 'curve = "spiral"', "target.curve", "unknown curve 'spiral'"),
+        ('curve = "arc"\nscale_mm = -60.0', "deflection_mm = [1.0, 2.0]", "target.deflection_mm", "length >= 8"),
+        ("z_min_mm = -45.0", "z_min_mm = 20.0", "envelope", "below z_max_mm"),
+        ("z_min_mm = -45.0", "z_min_mm = -45.0\nwidth = 3", "envelope.width", "unknown key"),
+        ("stream = 120.0", "stream = -1.0", "timeouts.stream", "> 0"),
+        ("stream = 120.0", "bake = 3.0", "timeouts.bake", "not a state with a timeout"),
+        ("forgetting = 0.9", "forgetting = 1.5", "adaptation.forgetting", "<= 1"),
+        ('twin = "twins/default.twin.npz"', 'twin = ""', "job.twin", "needs a twin file"),
+    ],
+)
+def test_bad_plans_name_the_key(old, new, key, fragment):
+    assert old in GOOD
+    with pytest.raises(BadInput) as e:
+        planlib.loads(GOOD.replace(old, new, 1), "bad.toml")
+    text = str(e.value)
+    assert text.startswith(f"bad.toml: {key}") and fragment in text and "\n" not in text, text
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    with pytest.raises(BadInput, match="not valid TOML"):
+        planlib.loads("[job\nname=", "x.toml")
+    with pytest.raises(BadInput, match="plan file not found"):
+        planlib.load(tmp_path / "none.toml")

@@ -135,14 +135,23 @@ def draw(path: str | Path) -> Path:
     fmt = p.suffix.lstrip(".") or "png"
     if fmt not in ("png", "svg", "pdf"):
         raise BadInput(str(p), "the diagram file must end in .png, .svg or .pdf")
+    class _Drawn:
+        pass
+
+    model = _Drawn()
+    # fault and abort leave every non-terminal state: one edge from a stand-in keeps the picture legible.
+    anywhere = "any state"
+    drawn = [list(tr) for tr in TRANSITIONS if not isinstance(tr[1], list)]
+    drawn += [[tr[0], anywhere, tr[2]] for tr in TRANSITIONS if isinstance(tr[1], list)]
     GraphMachine(
-        model=None,
-        states=list(STATES),
-        transitions=[list(tr) for tr in TRANSITIONS],
+        model=model,
+        states=[*STATES, anywhere],
+        transitions=drawn,
         initial="idle",
         auto_transitions=False,
         graph_engine="graphviz",
         title="cellrt forming cycle",
         show_conditions=False,
-    ).get_graph().draw(str(p), format=fmt, prog="dot")
+    )
+    model.get_graph().draw(str(p), format=fmt, prog="dot")  # type: ignore[attr-defined]
     return p

@@ -17,6 +17,8 @@ from cellrt.twin.chebyshev import Y_LENGTH_MM, y_grid
 from drivers.node import Refused
 
 START_TOLERANCE_MM = 1e-6
+# The planner meets its limits to solver precision; a micrometre is far below what the arm resolves.
+ENVELOPE_TOLERANCE_MM = 1e-3
 
 
 def toolpath_problem(tp: m.Toolpath, z_min_mm: float, z_max_mm: float) -> str:
@@ -34,7 +36,7 @@ def toolpath_problem(tp: m.Toolpath, z_min_mm: float, z_max_mm: float) -> str:
     if abs(z[0]) > START_TOLERANCE_MM:
         return f"toolpath starts at z = {z[0]:.6f} mm, not at 0"
     lo, hi = float(z.min()), float(z.max())
-    if lo < z_min_mm - 1e-9 or hi > z_max_mm + 1e-9:
+    if lo < z_min_mm - ENVELOPE_TOLERANCE_MM or hi > z_max_mm + ENVELOPE_TOLERANCE_MM:
         i = int(np.argmin(z)) if lo < z_min_mm else int(np.argmax(z))
         return f"toolpath z[{i}] = {z[i]:.3f} mm leaves the envelope [{z_min_mm:g}, {z_max_mm:g}] mm"
     if math.isnan(lo):

@@ -1,0 +1,91 @@
+"""The cycle state machine: the table, timeouts as faults, sequence checking, the diagram."""
+
+import time
+
+import pytest
+from transitions import MachineError
+
+from cellrt import machine as mc
+
+
+class Model(mc.CycleModel):
+    def __init__(self):
+        super().__init__()
+        self.entered = []
+
+    def changed(self, event):
+        self.entered.append(self.state)
+
+
+def run_cycle(model):
+    for trigger in ("planned", "homed", "gripped", "streamed", "returned", "released", "captured", "updated"):
+        getattr(model, trigger)()
+
+
+def test_a_whole_job_follows_the_table():
+    model = Model()
+    mc.build(model, after_state_change="changed")
+    model.start()
+    model.preflight_ok()
+    model.captured_initial()
+    run_cycle(model)
+    run_cycle(model)
+    model.finish()
+    assert model.state == "done"
+    seq = ["idle", *model.entered]
+    assert mc.check_sequence(seq) == (True, "")
+    assert seq[4:12] == ["home", "grip", "stream", "return", "release", "capture", "update", "plan"]
+
+
+def test_no_motion_out_of_order():
+    model = Model()
+    mc.build(model)
+    model.start()
+    with pytest.raises(MachineError):
+        model.streamed()  # from preflight: not a transition
+    assert model.state == "preflight"
+
+
+def test_pause_only_between_cycles_and_resume_goes_home():
+    model = Model()
+    mc.build(model)
+    model.start()
+    model.preflight_ok()
+    model.captured_initial()
+    model.pause()
+    assert model.state == "paused"
+    model.resume()
+    assert model.state == "home"
+    with pytest.raises(MachineError):
+        model.pause()  # not mid-cycle
+
+
+@pytest.mark.parametrize("trigger", ["fault", "abort"])
+def test_fault_and_abort_from_every_working_state(trigger):
+    for state in (*mc.WORKING, "paused", "idle"):
+        model = Model()
+        m = mc.build(model, timeouts_s={s: 60.0 for s in mc.WORKING})
+        m.set_state(state)
+        getattr(model, trigger)()
+        assert model.state == ("fault" if trigger == "fault" else "aborted")
+
+
+def test_state_timeout_is_a_fault():
+    model = Model()
+    mc.build(model, timeouts_s={"home": 0.2}, after_state_change="changed")
+    model.start()
+    model.preflight_ok()
+    model.captured_initial()
+    model.planned()
+    time.sleep(0.5)
+    assert model.state == "fault" and model.timed_out == "home"
+
+
+def test_check_sequence_names_the_bad_step():
+    ok, why = mc.check_sequence(["idle", "preflight", "capture", "plan", "home", "stream"])
+    assert not ok and why == "home -> stream is not a transition of the cycle"
+
+
+def test_draw_writes_a_png(tmp_path):
+    out = mc.draw(tmp_path / "cycle.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000

@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "bus": "cellrt.benchmarks.bus",
     "recorder": "cellrt.benchmarks.recorder",
     "plant": "cellrt.benchmarks.plant",
+    "mpc": "cellrt.benchmarks.mpc",
 }
 
 

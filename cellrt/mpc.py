@@ -27,10 +27,10 @@ objective and has no effect on the plan. Per move, on the coefficients in mm:
 
 Exact h2 by elimination
 -----------------------
-c1 = (1, -c1[1:]...) has a leading 1, so c_k = E w_k with w_k = c_k[1:] (mm) and
-E = [-c1[1:]'; I_{p-1}]. Then c1' E = 0 with entries 0/+-1 only: the start of every planned path
-is 0 to floating-point rounding (~1e-15 mm), whatever the solver's tolerance. The decision
-variables are W = [w_0; ...; w_{N-1}] (N (p-1) = 24 at paper size).
+c1[0] = T_0(-1) = 1, so h2 fixes c_k[0] = -c1[1:]' c_k[1:]: c_k = E w_k with w_k = c_k[1:] (mm) and
+E = [-c1[1:]'; I_{p-1}]. c1' E = 0 with entries 0/+-1 only, so the start of every planned path is 0
+to floating-point rounding (~1e-15 mm), whatever the solver's tolerance. The decision variables are
+W = [w_0; ...; w_{N-1}] (N (p-1) = 24 at paper size).
 
 Condensed form (states eliminated)
 ----------------------------------
@@ -54,6 +54,13 @@ sparsity pattern never changes), q = 2g, and the constraint rows of each move ma
 calls ``update(Px=...)``; when z_0 or z_r change, only q changes; the change bound moves l and u.
 Each solve is warm-started from the previous plan shifted by one move.
 
+Exactness without a tight ADMM tolerance: OSQP's polish solves the KKT system of the active set
+that ADMM suggests, which is exact once that set is right. Each solve runs ADMM to a loose tolerance,
+polishes, and checks the KKT conditions itself (`kkt_residual`; sufficient for optimality of a
+convex QP); only when they fail does ADMM go on, from where it stopped, to the next tolerance of
+`DEFAULT_EPS_STAGES`. The last stage's answer is accepted as OSQP gives it, and
+`MpcResult.kkt_residual` says how exact it is. Predicted physical shapes are y = C_out z + c0_out.
+
 Rows that the elimination makes redundant are left out rather than duplicated (duplicate active
 rows hurt OSQP's polish): the envelope at y = 0 (it is z = 0 by h2; checked by logic instead), and
 g2, which is the same row as the envelope at y = 120 mm (T_n(1) = 1) and becomes its upper bound.
@@ -72,7 +79,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -82,17 +89,16 @@ import scipy.sparse as sp
 from cellrt.errors import BadInput, CellrtError
 from cellrt.twin import chebyshev
 
-N_REDUCED = 4  # the last entries of z are the PCA states x~ (PAPER.md: Deep Koopman)
 PAPER_REDUCED_WEIGHTS = (20.0, 10.0, 10.0, 1.0)
 PAPER_HORIZON = 6
 PAPER_R = 1e-5
 PAPER_TERMINAL_FACTOR = 0.1
 
-# OSQP defaults for the condensed form: tight enough that polish (which solves the KKT system of the
-# active set exactly) starts from the right active set; measured in cellrt.benchmarks.mpc.
+# OSQP settings of the condensed form (its eps comes from DEFAULT_EPS_STAGES; the sparse form has
+# its own, cellrt.mpc_sparse.SPARSE_OSQP).
 DEFAULT_OSQP: dict[str, Any] = {
-    "eps_abs": 1e-7,
-    "eps_rel": 1e-7,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
     "max_iter": 20000,
     "polishing": True,
     "polish_refine_iter": 5,
@@ -188,9 +194,10 @@ class MpcResult:
     status: str
     iterations: int
     solve_ms: float  # wall time of the whole solve call (building q, bounds, OSQP, polish)
-    osqp_ms: float = 0.0  # OSQP's own run time
-    polished: bool = False
-    extra: dict[str, float] = field(default_factory=dict)
+    osqp_ms: float = 0.0  # OSQP's own run time, all stages
+    polished: bool = False  # OSQP's polish succeeded (on the last stage run)
+    stages: int = 1  # ADMM tolerance stages used (condensed form)
+    kkt_residual: float = float("nan")  # relative KKT violation of the answer (condensed form)
 
     @property
     def first_coeffs_mm(self) -> np.ndarray:
@@ -233,15 +240,6 @@ def reduction_matrix(p: int) -> np.ndarray:
     e[0, :] = -c1[1:] / c1[0]  # c1[0] = T0(-1) = 1: the division is exact
     e[1:, :] = np.eye(p - 1)
     return e
-
-
-@dataclass(frozen=True)
-class _Rows:
-    """Linear rows on one move's coefficients c (mm): lo <= G c <= hi, per move (lo, hi: (N, m))."""
-
-    g: np.ndarray  # (m, p)
-    lo: np.ndarray  # (N, m)
-    hi: np.ndarray  # (N, m)
 
 
 class _Problem:
@@ -301,10 +299,10 @@ class _Problem:
         self.y_mm = chebyshev.y_grid()
         self.c1 = chebyshev.start_row(self.p)
         self.ones = chebyshev.end_row(self.p)
-        # The later moves' polytope never changes: an empty one is a plan error, found here (preflight)
-        # rather than at the first solve.
-        if self.n > 1:
-            self._raise_if_conflicting(first=False, z_prev=None)
+        self._build_rows()
+        # Without the change bound every move's polytope is fixed: an empty one is a plan error, found
+        # here (preflight) rather than at the first solve.
+        self.raise_if_infeasible(None)
 
     # -- limits --------------------------------------------------------------------------------------
 
@@ -312,10 +310,14 @@ class _Problem:
         lim, npts = self.limits, chebyshev.N_POINTS
         self.z_min = _vector(lim.z_min_mm, npts, "mpc.limits.z_min_mm", allow_inf=True)
         self.z_max = _vector(lim.z_max_mm, npts, "mpc.limits.z_max_mm", allow_inf=True)
+        if (self.z_min == np.inf).any() or (self.z_max == -np.inf).any():
+            raise BadInput("mpc.limits", "z_min_mm = +inf or z_max_mm = -inf leaves no toolpath")
         self.c_min = _vector(-np.inf if lim.coeff_min_mm is None else lim.coeff_min_mm, self.p,
                              "mpc.limits.coeff_min_mm", allow_inf=True)
         self.c_max = _vector(np.inf if lim.coeff_max_mm is None else lim.coeff_max_mm, self.p,
                              "mpc.limits.coeff_max_mm", allow_inf=True)
+        if (self.c_min == np.inf).any() or (self.c_max == -np.inf).any():
+            raise BadInput("mpc.limits", "coeff_min_mm = +inf or coeff_max_mm = -inf leaves no toolpath")
         self.has_box = bool(np.isfinite(self.c_min).any() or np.isfinite(self.c_max).any())
         if lim.end_margin_mm is not None and not np.isfinite(lim.end_margin_mm):
             raise BadInput("mpc.limits.end_margin_mm", "must be finite or None")
@@ -329,9 +331,10 @@ class _Problem:
             raise BadInput("mpc.limits.max_change_mm", "must be non-negative")
 
     def _z_prev(self, z_prev_mm: np.ndarray | None) -> np.ndarray | None:
-        if z_prev_mm is None or self.max_change is None:
-            return None  # first cycle (no previous toolpath) or no change bound in the plan
-        return _vector(z_prev_mm, chebyshev.N_POINTS, "mpc.z_prev_mm")
+        if z_prev_mm is None:
+            return None  # the first cycle: no previous toolpath, no change bound
+        z_prev = _vector(z_prev_mm, chebyshev.N_POINTS, "mpc.z_prev_mm")
+        return None if self.max_change is None else z_prev  # the plan has no change bound
 
     def point_bounds(self, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Bounds (N, 20) on the toolpath points of each move: envelope, g2 at the end, change on move 0."""
@@ -345,23 +348,44 @@ class _Problem:
             hi[0] = np.minimum(hi[0], z_prev + self.max_change)
         return lo, hi
 
-    def rows(self, z_prev: np.ndarray | None) -> _Rows:
-        """All inequality rows on c per move: [box (if any); toolpath points 1..19]."""
-        lo_pts, hi_pts = self.point_bounds(z_prev)
-        g = [self.basis[1:]]
-        lo = [lo_pts[:, 1:]]
-        hi = [hi_pts[:, 1:]]
+    def _build_rows(self) -> None:
+        """The inequality rows on one move's c: [box (if any); toolpath points 1..19], and their
+        bounds for every move without the change bound (constant, so built once)."""
+        lo_pts, hi_pts = self.point_bounds(None)
+        g, lo, hi = [self.basis[1:]], [lo_pts[:, 1:]], [hi_pts[:, 1:]]
         if self.has_box:
             g.insert(0, np.eye(self.p))
             lo.insert(0, np.tile(self.c_min, (self.n, 1)))
             hi.insert(0, np.tile(self.c_max, (self.n, 1)))
-        return _Rows(np.vstack(g), np.hstack(lo), np.hstack(hi))
+        self.row_g = np.vstack(g)  # (m_move, p)
+        self.m_move = self.row_g.shape[0]
+        self._pt0 = self.p if self.has_box else 0  # where the point rows start within a move
+        self._lo = np.ascontiguousarray(np.hstack(lo).ravel())
+        self._hi = np.ascontiguousarray(np.hstack(hi).ravel())
+        self._lo.setflags(write=False)
+        self._hi.setflags(write=False)
+
+    def bounds(self, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """lo, hi (N m_move,) of all moves' rows; the change bound tightens move 0's point rows."""
+        if z_prev is None:
+            return self._lo, self._hi
+        assert self.max_change is not None
+        lo, hi = self._lo.copy(), self._hi.copy()
+        sl = slice(self._pt0, self.m_move)
+        lo[sl] = np.maximum(lo[sl], (z_prev - self.max_change)[1:])
+        hi[sl] = np.minimum(hi[sl], (z_prev + self.max_change)[1:])
+        return lo, hi
 
     def quick_check(self, z_prev: np.ndarray | None) -> bool:
-        """Cheap logic run before every solve: True when some point's bounds exclude everything
-        (or exclude z = 0 at the start). False does not prove feasibility (the LP diagnosis does)."""
+        """Cheap logic before every solve: True when the first move's change bound empties a point's
+        interval or keeps z = 0 out of reach at the start. (Without the change bound every move's
+        polytope was proven non-empty at construction.) False does not prove feasibility: the solver
+        and, on failure, the LP diagnosis do."""
+        if z_prev is None:
+            return False
+        assert self.max_change is not None
         lo, hi = self.point_bounds(z_prev)
-        return bool((lo > hi).any() or (lo[:, 0] > 0).any() or (hi[:, 0] < 0).any())
+        return bool((lo[0] > hi[0]).any() or abs(z_prev[0]) > self.max_change[0])
 
     # -- diagnosis -----------------------------------------------------------------------------------
 
@@ -385,12 +409,11 @@ class _Problem:
         g = np.vstack([pt[0] for pt in parts])
         lo = np.concatenate([pt[1] for pt in parts])
         hi = np.concatenate([pt[2] for pt in parts])
+        if (lo > hi).any():
+            return False
         eq = lo == hi
-        a_ub, b_ub = [], []
         up = ~eq & np.isfinite(hi)
         dn = ~eq & np.isfinite(lo)
-        if lo.size and (lo > hi).any():
-            return False
         a_ub = np.vstack([g[up], -g[dn]])
         b_ub = np.concatenate([hi[up], -lo[dn]])
         res = linprog(
@@ -448,9 +471,15 @@ class _Problem:
         return ""
 
     def diagnose(self, z_prev: np.ndarray | None) -> tuple[list[tuple[str, ...]], str]:
-        """(conflicting group sets, one-line explanation); empty when every move is feasible."""
-        pieces, found = [], []
-        checks = [(True, "first move")] + ([(False, "later moves")] if self.n > 1 else [])
+        """(minimal conflicting group sets, one-line explanation); empty when every move is feasible.
+
+        Without a change bound all moves share one polytope; with one, the first move has its own."""
+        if z_prev is not None:
+            checks = [(True, "first move")] + ([(False, "later moves")] if self.n > 1 else [])
+        else:
+            checks = [(False, "every move")]
+        pieces: list[str] = []
+        found: list[tuple[str, ...]] = []
         for first, label in checks:
             for subset in self.conflicts(first, z_prev):
                 if subset in found:
@@ -461,19 +490,15 @@ class _Problem:
                 pieces.append(f"{label}: {what}" + (f" ({detail})" if detail else ""))
         return found, "; ".join(pieces)
 
-    def _raise_if_conflicting(self, first: bool, z_prev: np.ndarray | None, status: str = "") -> None:
-        found = []
-        checks = [first] if not first else [True] + ([False] if self.n > 1 else [])
-        for f in checks:
-            found += [s for s in self.conflicts(f, z_prev) if s not in found]
+    def raise_if_infeasible(self, z_prev: np.ndarray | None, status: str = "infeasible") -> None:
+        found, text = self.diagnose(z_prev)
         if found:
-            _, text = self.diagnose(z_prev)
             flat = tuple(sorted({g for s in found for g in s}))
-            raise MpcInfeasible(f"MPC infeasible: {text}", status=status or "infeasible", conflicts=flat)
+            raise MpcInfeasible(f"MPC infeasible: {text}", status=status, conflicts=flat)
 
     def fail(self, status: str, iterations: int, z_prev: np.ndarray | None) -> None:
         """The solver gave no solution: name the conflict if there is one, else say it did not converge."""
-        self._raise_if_conflicting(True, z_prev, status)
+        self.raise_if_infeasible(z_prev, status)
         raise MpcError(
             f"MPC did not converge: OSQP status '{status}' after {iterations} iterations "
             "(every constraint group is feasible; the problem may be badly scaled)",
@@ -486,10 +511,10 @@ class _Problem:
         return _vector(z0, self.d_z, "mpc.z0"), _vector(z_ref, self.d_z, "mpc.z_ref")
 
     def objective(self, z_pred: np.ndarray, u_model: np.ndarray, z_ref: np.ndarray) -> float:
+        """The paper's J on a predicted trajectory (z_0 term included)."""
         e = z_pred - z_ref
-        j = float(np.einsum("kd,d,kd->", e[:-1], self.q, e[:-1]))
-        j += float(e[-1] @ (self.qn * e[-1]))
-        return j + float(np.einsum("kp,p,kp->", u_model, self.r, u_model))
+        e *= e
+        return float(e[:-1].sum(axis=0) @ self.q + e[-1] @ self.qn + (u_model * u_model).sum(axis=0) @ self.r)
 
     def result(
         self,
@@ -498,7 +523,8 @@ class _Problem:
         z_ref: np.ndarray,
         info: Any,
         t0: float,
-        extra: dict[str, float] | None = None,
+        stages: int = 1,
+        kkt_residual: float = float("nan"),
     ) -> MpcResult:
         u_model = coeffs / self.u_scale
         y_pred = None if self.c_out is None else z_pred @ self.c_out.T + self.c0_out
@@ -514,17 +540,26 @@ class _Problem:
             solve_ms=(time.perf_counter() - t0) * 1e3,
             osqp_ms=float(info.run_time) * 1e3,
             polished=int(info.status_polish) == 1,
-            extra=extra or {},
+            stages=stages,
+            kkt_residual=kkt_residual,
         )
 
 
+_INFEASIBLE = {
+    int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE),
+    int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE),
+}
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_POLISH_NOT_NEEDED = 2  # OSQP 1.x info.status_polish: 1 done, -1 failed, 0 off, 2 no active row
+
+
 def _solved(info: Any) -> bool:
-    return int(info.status_val) == int(osqp.SolverStatus.OSQP_SOLVED)
+    return int(info.status_val) == _SOLVED
 
 
 def _upper_pattern(n: int) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
     """A CSC matrix holding every upper-triangle entry of an n x n matrix (explicit zeros kept, so
-    the pattern is fixed), and the (row, col) of each stored entry in CSC order (for Px)."""
+    the pattern never changes), and the (row, col) of each stored entry in CSC order (for Px)."""
     cols = np.concatenate([np.full(j + 1, j) for j in range(n)])
     rows = np.concatenate([np.arange(j + 1) for j in range(n)])
     indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))])
@@ -532,46 +567,82 @@ def _upper_pattern(n: int) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
     return mat, rows, cols
 
 
+# ADMM converges slowly here (the 19 envelope rows of a move live in a 4-dimensional space), but
+# polish finds the exact optimum as soon as ADMM has the active set right, long before a tight
+# tolerance is met: on the benchmark's closed loop about 3 solves in 4 are exact after the 1e-3 stage,
+# and a 1e-2 first stage cost more than it saved. The last stage's answer is OSQP's at eps 1e-8,
+# accepted even unpolished (MpcResult.kkt_residual then says how far from exact it is).
+DEFAULT_EPS_STAGES: tuple[float, ...] = (1e-3, 1e-5, 1e-8)
+KKT_TOL = 1e-9  # relative; polish reaches ~1e-14 when the active set is right
+
+
 class CondensedMpc(_Problem):
     """The production MPC: states eliminated, N (p-1) variables, OSQP set up once.
 
     Args (units): A (d_z x d_z), B (d_z x p) of the twin, acting on u~ = coeffs_mm / u_scale;
     horizon N; limits in mm (`MpcLimits`); weights (`MpcWeights`, default the paper's);
-    u_scale (p,) mm per model unit (default ones); C_out (n_out x d_z), c0_out (n_out,) mm for the
-    reported physical predictions y = C_out z + c0_out; osqp_settings override `DEFAULT_OSQP`.
+    u_scale (p,) mm per model unit (default ones); c_out (n_out x d_z), c0_out (n_out,) mm for the
+    reported physical predictions y = c_out z + c0_out; osqp_settings override `DEFAULT_OSQP`;
+    eps_stages: the ADMM tolerances tried in turn (see `DEFAULT_EPS_STAGES`).
     """
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        *,
+        eps_stages: tuple[float, ...] = DEFAULT_EPS_STAGES,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(a, b, **kwargs)
+        if not eps_stages or any(not (0 < e < 1) for e in eps_stages):
+            raise BadInput("mpc.eps_stages", f"expected tolerances in (0, 1), got {eps_stages!r}")
+        self.eps_stages = tuple(float(e) for e in eps_stages)
         self.e = reduction_matrix(self.p)
         self.m = self.p - 1
         self.nv = self.n * self.m
         # G = diag(1/u_scale) E: model input per mm of the free coefficients.
         self.gmat = self.e / self.u_scale[:, None]
         self.r_w = self.gmat.T @ (self.r[:, None] * self.gmat)  # G' R G, (m x m)
-        # Block-reversal index of the first k blocks, k = 1..N: Gamma_k = Ms[:, rev[k]].
-        self._rev = [
-            np.concatenate([np.arange((k - 1 - i) * self.m, (k - i) * self.m) for i in range(k)])
-            for k in range(1, self.n + 1)
-        ]
+        self._index_maps()
         self._p_pattern, self._p_rows, self._p_cols = _upper_pattern(self.nv)
         self._condense()
 
-        rows = self.rows(None)
-        self._row_g = rows.g
-        self.m_move = rows.g.shape[0]
-        block = sp.csc_matrix(rows.g @ self.e)
-        a_qp = sp.block_diag([block] * self.n, format="csc")
+        # Constraint rows of all moves on W (block diagonal, constant: B does not enter).
+        self._c_dense = np.kron(np.eye(self.n), self.row_g @ self.e)
+        a_qp = sp.csc_matrix(self._c_dense)
         self._solver = osqp.OSQP()
         p_mat = self._p_pattern.copy()
         p_mat.data = self._px()
-        # OSQP's update() writes into the matrices given to setup: give it copies we never reuse.
-        self._solver.setup(p_mat, np.zeros(self.nv), a_qp.copy(), rows.lo.ravel(), rows.hi.ravel(),
-                           **self.settings)
+        # OSQP's update() writes into the matrices given to setup: it gets copies nobody else holds.
+        self._solver.setup(p_mat, np.zeros(self.nv), a_qp.copy(), self._lo.copy(), self._hi.copy(),
+                           **{**self.settings, "eps_abs": self.eps_stages[0], "eps_rel": self.eps_stages[0]})
+        self._eps = self.eps_stages[0]
+        self._bounds_default = True  # OSQP holds the bounds without the change bound
         self._x_prev: np.ndarray | None = None
         self._y_prev: np.ndarray | None = None
 
     # -- condensing ----------------------------------------------------------------------------------
+
+    def _index_maps(self) -> None:
+        """Index maps for Gamma W and its adjoint Gamma' v without forming Gamma.
+
+        Gamma_k W = Ms[:, :k m] @ [w_{k-1}; ...; w_0], so with T (N m x N), T[a m + t, k-1] =
+        W[(k-1-a) m + t] for a < k (zero elsewhere), the forced response of all k is Ms @ T."""
+        n, m = self.n, self.m
+        dst, src = [], []
+        rev = []
+        for k in range(1, n + 1):
+            blocks = []
+            for a in range(k):
+                for t in range(m):
+                    dst.append((a * m + t) * n + (k - 1))
+                    src.append((k - 1 - a) * m + t)
+                blocks.append(np.arange((k - 1 - a) * m, (k - a) * m))
+            rev.append(np.concatenate(blocks))
+        self._dst = np.array(dst)
+        self._src = np.array(src)
+        self._rev = rev  # rev[k-1]: the block order of Gamma_k (for H)
 
     def _condense(self) -> None:
         """M_j = A^j B G by M_j = A M_{j-1} (no dense powers of A), then H from two Gram products."""
@@ -583,43 +654,45 @@ class CondensedMpc(_Problem):
         self.ms = ms
         gram = ms.T @ (self.q[:, None] * ms)
         gram_n = ms.T @ (self.qn[:, None] * ms)
-        h = np.zeros((self.nv, self.nv))
+        h = np.kron(np.eye(n), self.r_w)
         for k in range(1, n + 1):
             idx = self._rev[k - 1]
-            src = gram if k < n else gram_n
-            h[: k * m, : k * m] += src[np.ix_(idx, idx)]
-        h += np.kron(np.eye(n), self.r_w)
-        self.h = 0.5 * (h + h.T)  # exact symmetry: OSQP reads the upper triangle only
+            h[: k * m, : k * m] += (gram if k < n else gram_n)[np.ix_(idx, idx)]
+        self.h = 0.5 * (h + h.T)  # exact symmetry: OSQP reads only the upper triangle
+        self._p_dense = 2.0 * self.h
 
     def _px(self) -> np.ndarray:
-        return np.ascontiguousarray(2.0 * self.h[self._p_rows, self._p_cols])
+        return np.ascontiguousarray(self._p_dense[self._p_rows, self._p_cols])
 
     def set_b(self, b: np.ndarray) -> None:
-        """A new B (after an RLS update): re-condense and update P in place (same sparsity pattern)."""
+        """A new B (after an RLS update): re-condense and update P in place (same sparsity pattern).
+        The constraint matrix does not depend on B; the warm start is kept."""
         self.b = _matrix(b, (self.d_z, self.p), "mpc.B")
         self._condense()
         self._solver.update(Px=self._px())
 
-    def linear_term(self, z0: np.ndarray, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(g, F): g of the docstring and the free response F[k] = A^k z0, k = 0..N (mat-vecs)."""
-        n, m = self.n, self.m
-        free = np.empty((n + 1, self.d_z))
+    def free_response(self, z0: np.ndarray) -> np.ndarray:
+        """F[k] = A^k z0 for k = 0..N, by N mat-vecs."""
+        free = np.empty((self.n + 1, self.d_z))
         free[0] = z0
-        for k in range(1, n + 1):
+        for k in range(1, self.n + 1):
             free[k] = self.a @ free[k - 1]
-        wq = np.tile(self.q, (n, 1))
-        wq[-1] = self.qn
-        ys = self.ms.T @ (wq * (free[1:] - z_ref)).T  # (N m, N): column k-1 is Ms' Q_k (f_k - z_r)
-        g = np.zeros(self.nv)
-        for k in range(1, n + 1):
-            g[: k * m] += ys[self._rev[k - 1], k - 1]
-        return g, free
+        return free
+
+    def linear_term(self, free: np.ndarray, z_ref: np.ndarray) -> np.ndarray:
+        """g = sum_k Gamma_k' Q_k (f_k - z_r), through Ms' and the adjoint of the index map."""
+        e = free[1:] - z_ref
+        e[:-1] *= self.q
+        e[-1] *= self.qn
+        ys = self.ms.T @ e.T  # (N m, N): column k-1 is Ms' Q_k (f_k - z_r)
+        return np.bincount(self._src, weights=ys.ravel()[self._dst], minlength=self.nv)
 
     def predict(self, w: np.ndarray, free: np.ndarray) -> np.ndarray:
         """z_k = f_k + Gamma_k W for k = 0..N, (N+1, d_z)."""
+        t = np.zeros(self.nv * self.n)
+        t[self._dst] = w[self._src]
         z = free.copy()
-        for k in range(1, self.n + 1):
-            z[k] += self.ms[:, self._rev[k - 1]] @ w[: k * self.m]
+        z[1:] += (self.ms @ t.reshape(self.nv, self.n)).T
         return z
 
     # -- solving -------------------------------------------------------------------------------------
@@ -635,31 +708,87 @@ class CondensedMpc(_Problem):
         """Plan N moves from the measured lift z0 toward z_ref = lift(target).
 
         z_prev_mm: the previous cycle's toolpath (20 points, mm), for the change bound (if the limits
-        have one). warm_start: start OSQP from the previous plan shifted by one move.
+        have one; None on the first cycle). warm_start: start OSQP from the previous plan shifted by
+        one move (else from zero).
         Raises MpcInfeasible (constraints conflict) or MpcError (no convergence); never a fallback.
         """
         t0 = time.perf_counter()
         z0, z_ref = self.check_state(z0, z_ref)
         z_prev = self._z_prev(z_prev_mm)
         if self.quick_check(z_prev):
-            self._raise_if_conflicting(True, z_prev)
-        g, free = self.linear_term(z0, z_ref)
-        rows = self.rows(z_prev)
-        self._solver.update(q=2.0 * g, l=rows.lo.ravel(), u=rows.hi.ravel())
+            self.raise_if_infeasible(z_prev)
+        free = self.free_response(z0)
+        q = 2.0 * self.linear_term(free, z_ref)
+        lo, hi = self.bounds(z_prev)
+        if z_prev is not None or not self._bounds_default:
+            self._solver.update(q=q, l=lo, u=hi)
+            self._bounds_default = z_prev is None
+        else:
+            self._solver.update(q=q)
         if warm_start and self._x_prev is not None:
             self._solver.warm_start(x=self._x_prev, y=self._y_prev)
         elif not warm_start:
             self._solver.warm_start(x=np.zeros(self.nv), y=np.zeros(self.n * self.m_move))
-        res = self._solver.solve(raise_error=False)
-        if not _solved(res.info):
-            self._x_prev = self._y_prev = None
-            self.fail(res.info.status, res.info.iter, z_prev)
-        w = np.array(res.x, dtype=float)
-        y = np.array(res.y, dtype=float)
+        w, y, info, stages, kkt = self._staged_solve(q, lo, hi, z_prev)
         self._x_prev = self._shift(w, self.m)
         self._y_prev = self._shift(y, self.m_move)
         coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
-        return self.result(coeffs, self.predict(w, free), z_ref, res.info, t0)
+        return self.result(coeffs, self.predict(w, free), z_ref, info, t0, stages, kkt)
+
+    def _set_eps(self, eps: float) -> None:
+        if eps != self._eps:
+            self._solver.update_settings(eps_abs=eps, eps_rel=eps)
+            self._eps = eps
+
+    def _staged_solve(
+        self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_prev: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, Any, int, float]:
+        """ADMM to each tolerance of `eps_stages` in turn (continuing, not restarting) until the
+        polished point passes `kkt_residual`; the last stage's plain OSQP answer is accepted as is."""
+        iters, run_s = 0, 0.0
+        for stage, eps in enumerate(self.eps_stages, start=1):
+            self._set_eps(eps)
+            res = self._solver.solve(raise_error=False)
+            iters += int(res.info.iter)
+            run_s += float(res.info.run_time)
+            status = int(res.info.status_val)
+            if status in _INFEASIBLE:
+                break
+            if status != _SOLVED:
+                continue  # a loose stage that stopped early: the next one goes on from here
+            x, y = np.array(res.x), np.array(res.y)
+            kkt = self.kkt_residual(x, y, q, lo, hi)
+            if kkt > KKT_TOL and int(res.info.status_polish) == _POLISH_NOT_NEEDED:
+                # OSQP skips polish when no row is active; the exact answer is then P x = -q.
+                x_free = np.linalg.solve(self._p_dense, -q)
+                y_free = np.zeros_like(y)
+                kkt_free = self.kkt_residual(x_free, y_free, q, lo, hi)
+                if kkt_free <= KKT_TOL:
+                    x, y, kkt = x_free, y_free, kkt_free
+            if kkt <= KKT_TOL or stage == len(self.eps_stages):
+                res.info.iter, res.info.run_time = iters, run_s
+                return x, y, res.info, stage, kkt
+        self._x_prev = self._y_prev = None
+        self._set_eps(self.eps_stages[0])
+        self.fail(str(res.info.status), iters, z_prev)
+        raise AssertionError("unreachable")  # fail() always raises
+
+    def kkt_residual(self, x: np.ndarray, y: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        """Largest relative violation of the KKT conditions of min 1/2 x'Px + q'x, lo <= Cx <= hi:
+        primal feasibility, stationarity Px + q + C'y = 0, and dual signs (y > 0 only on rows at
+        their upper bound, y < 0 only at their lower bound; OSQP's convention). 0 = exact optimum;
+        these conditions are sufficient for a convex QP, so passing them proves optimality."""
+        cx = self._c_dense @ x
+        px = self._p_dense @ x
+        cty = y @ self._c_dense
+        scale_p = 1.0 + np.abs(cx).max()
+        scale_d = 1.0 + max(np.abs(px).max(), np.abs(q).max(), np.abs(cty).max())
+        primal = max((cx - hi).max(), (lo - cx).max(), 0.0) / scale_p
+        stationarity = np.abs(px + q + cty).max() / scale_d
+        tol = KKT_TOL * scale_p
+        # A multiplier on a row that is not at the matching bound breaks complementary slackness.
+        wrong = max((y * (cx < hi - tol)).max(), (-y * (cx > lo + tol)).max(), 0.0) / scale_d
+        return float(max(primal, stationarity, wrong))
 
     def _shift(self, v: np.ndarray, block: int) -> np.ndarray:
         """Receding-horizon warm start: drop move 0, repeat the last move."""

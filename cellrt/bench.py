@@ -17,11 +17,12 @@ from collections.abc import Callable
 
 from cellrt.errors import BadInput
 
-# name -> module; the order is the order they run in.
+# name -> "module" (its run()) or "module:function"; the order is the order they run in.
 BENCHMARKS: dict[str, str] = {
     "bus": "cellrt.benchmarks.bus",
     "recorder": "cellrt.benchmarks.recorder",
     "plant": "cellrt.benchmarks.plant",
+    "train": "cellrt.benchmarks.train",
     "mpc": "cellrt.benchmarks.mpc",
 }
 
@@ -41,7 +42,8 @@ def run(names: list[str], report: Callable[[str], None]) -> dict[str, dict[str, 
     for name in names:
         report(f"bench {name}: running")
         t0 = time.perf_counter()
-        figures = importlib.import_module(BENCHMARKS[name]).run(report)
+        module, _, func = BENCHMARKS[name].partition(":")
+        figures = getattr(importlib.import_module(module), func or "run")(report)
         results[name] = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in figures.items()}
         report(f"bench {name}: done in {time.perf_counter() - t0:.1f} s")
     return results

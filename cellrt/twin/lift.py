@@ -41,7 +41,9 @@ def mlp_names(prefix: str, n_hidden: int) -> list[str]:
     return names + [f"{prefix}_skip"]
 
 
-def residual_mlp(x: np.ndarray, weights: Mapping[str, np.ndarray], prefix: str, n_hidden: int, activation: str) -> np.ndarray:
+def residual_mlp(
+    x: np.ndarray, weights: Mapping[str, np.ndarray], prefix: str, n_hidden: int, activation: str
+) -> np.ndarray:
     """The residual MLP of the paper's encoder/decoder (same arithmetic as koopman.ResidualMlp).
 
     h = act(W0 x + b0); each further hidden layer adds its output to h when the widths agree
@@ -81,8 +83,18 @@ class Twin:
       psi^-1, which the one-step and multi-step losses trained); `reduced(z)` = z[-r:] is the
       linear readout of the PCA coefficients (mm) and `reconstruct(x_tilde)` maps those to mm.
     * `predict(x_mm, u)` = decode(A lift(x) + B u); `rollout(x0_mm, U)` steps in z and decodes.
+    * Toolpaths: `toolpath(u)` -> z (20,) mm on `cheb_y_mm` (= `cheb_basis @ u`);
+      `coeffs(z_mm)` -> u (least squares, `chebyshev.fit`).
 
-    Everything is float64 numpy; A, B are plain arrays that RLS may replace via `with_B`.
+    For the MPC: A, B, `lift(target_mm)` for z_r, Q on z (its last r entries are x_tilde in
+    mm), u in mm with h2 `chebyshev.start_row() @ u == 0` and g2 `chebyshev.end_row() @ u < 0`.
+    For the RLS (`cellrt.twin.rls`): e = lift(x_meas) - A lift(x_prev), regressor u (mm),
+    then `twin.with_B(rls.B)`. `spectral_radius` is numpy's, of A (< 1 for a trained twin).
+    `header` holds the file's JSON header (config, metrics, data hash, content_sha256).
+
+    Dimensions: n_x = 8, r = 4, p = 5, n_obs = 256, d_z = 260 for the paper's configuration
+    (read them from the properties). Everything is float64 numpy; a Twin is immutable —
+    `with_B` / `with_A` return copies.
     """
 
     pca_mean: np.ndarray  # (n_x,) mm
@@ -193,11 +205,20 @@ class Twin:
         B = np.array(B, dtype=float)
         if B.shape != self.B.shape:
             raise ValueError(f"B must be {self.B.shape}, got {B.shape}")
+        return self._replace(A=self.A, B=B)
+
+    def with_A(self, A: np.ndarray) -> Twin:
+        A = np.array(A, dtype=float)
+        if A.shape != self.A.shape:
+            raise ValueError(f"A must be {self.A.shape}, got {A.shape}")
+        return self._replace(A=A, B=self.B)
+
+    def _replace(self, A: np.ndarray, B: np.ndarray) -> Twin:
         return Twin(
             pca_mean=self.pca_mean,
             pca_modes=self.pca_modes,
             x_scale=self.x_scale,
-            A=self.A,
+            A=A,
             B=B,
             weights=self.weights,
             hidden_enc=self.hidden_enc,

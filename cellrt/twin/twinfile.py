@@ -46,7 +46,9 @@ def content_hash(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
     h.update(FORMAT.encode() + b"\0" + header_bytes + b"\0")
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
-        h.update(name.encode() + b"\0" + a.dtype.str.encode() + b"\0" + json.dumps(list(a.shape)).encode() + b"\0")
+        h.update(
+            name.encode() + b"\0" + a.dtype.str.encode() + b"\0" + json.dumps(list(a.shape)).encode() + b"\0"
+        )
         h.update(a.tobytes())
     return h.hexdigest()
 
@@ -84,7 +86,9 @@ def _canonical(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
-def save(path: str | Path, twin: Twin, header: Mapping[str, Any], extras: Mapping[str, np.ndarray] | None = None) -> str:
+def save(
+    path: str | Path, twin: Twin, header: Mapping[str, Any], extras: Mapping[str, np.ndarray] | None = None
+) -> str:
     """Write the twin atomically; returns the content hash."""
     path = Path(path)
     arrays = twin_arrays(twin)
@@ -103,8 +107,12 @@ def save(path: str | Path, twin: Twin, header: Mapping[str, Any], extras: Mappin
             np.savez(
                 f,
                 **arrays,
-                **{_HEADER: np.frombuffer(head_bytes, dtype=np.uint8), _HASH: np.frombuffer(digest.encode(), dtype=np.uint8)},
+                **{
+                    _HEADER: np.frombuffer(head_bytes, dtype=np.uint8),
+                    _HASH: np.frombuffer(digest.encode(), dtype=np.uint8),
+                },
             )
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; the runtime may run as another user
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -151,7 +159,10 @@ def load_with_extras(path: str | Path) -> tuple[Twin, dict[str, np.ndarray]]:
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise BadInput(where, f"not a {FORMAT} file")
     if header.get("version") != VERSION:
-        raise BadInput(where, f"twin format version {header.get('version')!r} is not supported (this cellrt reads {VERSION})")
+        raise BadInput(
+            where,
+            f"twin format version {header.get('version')!r} is not supported (this cellrt reads {VERSION})",
+        )
     digest = content_hash(head_raw, raw)
     if digest != stored_hash.tobytes().decode("ascii", "replace"):
         raise BadInput(where, "content hash mismatch: the file was modified or corrupted after training")
@@ -226,11 +237,8 @@ def _mlp_shapes(prefix: str, d_in: int, hidden: tuple[int, ...], d_out: int) -> 
 
 
 def file_hash(path: str | Path) -> str:
-    """The content hash stored in (and verified against) a twin file."""
-    raw = _read_npz(Path(path))
-    if _HASH not in raw:
-        raise BadInput(str(path), "not a twin file (no __sha256__)")
-    return raw[_HASH].tobytes().decode("ascii", "replace")
+    """The verified content hash of a twin file (what a job log records as the twin's identity)."""
+    return str(load(path).header["content_sha256"])
 
 
 def export_plain(twin: Twin, out: str | Path, extras: Mapping[str, np.ndarray] | None = None) -> None:
@@ -238,7 +246,8 @@ def export_plain(twin: Twin, out: str | Path, extras: Mapping[str, np.ndarray] |
     arrays = twin_arrays(twin)
     arrays.update({k: np.asarray(v, dtype=np.float64) for k, v in (extras or {}).items()})
     header = {k: v for k, v in twin.header.items() if k not in ("extras", "arrays", _HASH)}
-    arrays["header_json"] = np.array(json.dumps(header, sort_keys=True))  # a unicode scalar: loads without pickle
+    # A 0-d unicode array, not an object array: it loads with allow_pickle=False.
+    arrays["header_json"] = np.array(json.dumps(header, sort_keys=True))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "wb") as f:

@@ -24,6 +24,8 @@ BENCHMARKS: dict[str, str] = {
     "plant": "cellrt.benchmarks.plant",
     "train": "cellrt.benchmarks.train",
     "mpc": "cellrt.benchmarks.mpc",
+    "cycle": "cellrt.benchmarks.cycle",
+    "dry_run": "cellrt.benchmarks.cycle:run_dry_run",
 }
 
 

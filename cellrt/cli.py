@@ -23,6 +23,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "cellrt.bus_commands",
     "cellrt.bench_commands",
     "cellrt.doe_commands",
+    "cellrt.job_commands",
     "cellrt.twin_commands",
 )
 

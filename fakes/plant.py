@@ -57,7 +57,7 @@ One cycle (forward + return pass) with toolpath z (20 values, mm, z up)
 Hardening makes a repeated toolpath bend less every cycle: for a node with
 excess r = |kappa_e| - kappa_y, each pass gives d = r/(1+h) and leaves
 r' = r/(1+h), so increments decay geometrically by (1+h)^-2 per cycle
-(h = 0.08: cycle 6 gives ~46 % of cycle 1) and a toolpath near the risen
+(h = 0.06: cycle 6 gives ~56 % of cycle 1) and a toolpath near the risen
 threshold stops forming. To keep forming at the same rate, the toolpath must
 go deeper each cycle: a nominal model fitted to early cycles over-predicts late ones.
 
@@ -131,9 +131,9 @@ class PlantParams:
     youngs_mpa: float = 193_000.0
     yield_mpa: float = 290.0
     material_scale: float = 1.0
-    wheel_factor: float = 0.12
-    bend_span_mm: float = 100.0
-    hardening: float = 0.08
+    wheel_factor: float = 0.053
+    bend_span_mm: float = 150.0
+    hardening: float = 0.06
     passes_per_cycle: int = 2
     contact_mm: float = 8.0
     # scatter

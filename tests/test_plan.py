@@ -1,5 +1,7 @@
 """Job plans: the shipped ones load; every malformed one is one line naming the file and key."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -22,9 +24,11 @@ def test_shipped_plans_load(name):
 
 
 def test_named_curve_becomes_eight_values():
-    p = planlib.loads(GOOD, "x.toml")
+    text = GOOD.replace("deflection_mm = [", 'curve = "arc"\nscale_mm = -60.0\n# deflection_mm = [', 1)
+    p = planlib.loads(text, "x.toml")
     assert p.target.deflection_mm[-1] == pytest.approx(-60.0, abs=1e-6)
     assert p.target.deflection_mm[0] == pytest.approx(0.0, abs=1e-6)
+    assert all(b <= a + 1e-9 for a, b in zip(p.target.deflection_mm, p.target.deflection_mm[1:], strict=False))
 
 
 @pytest.mark.parametrize(
@@ -33,8 +37,9 @@ def test_named_curve_becomes_eight_values():
         ("max_cycles = 6", 'max_cycles = "six"', "job.max_cycles", "Expected `int`"),
         ("max_cycles = 6", "max_cycles = 0", "job.max_cycles", ">= 1"),
         ("tolerance_mm = 1.5", "tolerance_mm = nan", "job.tolerance_mm", "not a finite number"),
-        ('curve = "arc"', 'curve = "spiral"', "target.curve", "unknown curve 'spiral'"),
-        ('curve = "arc"\nscale_mm = -60.0', "deflection_mm = [1.0, 2.0]", "target.deflection_mm", "length >= 8"),
+        ("deflection_mm = [", 'curve = "spiral"\n# [', "target.curve", "unknown curve 'spiral'"),
+        ("deflection_mm = [", "deflection_mm = [1.0, 2.0]\n# [", "target.deflection_mm", "length >= 8"),
+        ("deflection_mm = [", 'curve = "arc"\ndeflection_mm = [', "target", "exactly one of"),
         ("z_min_mm = -45.0", "z_min_mm = 20.0", "envelope", "below z_max_mm"),
         ("z_min_mm = -45.0", "z_min_mm = -45.0\nwidth = 3", "envelope.width", "unknown key"),
         ("stream = 120.0", "stream = -1.0", "timeouts.stream", "> 0"),
@@ -56,3 +61,11 @@ def test_not_toml_and_missing_file(tmp_path):
         planlib.loads("[job\nname=", "x.toml")
     with pytest.raises(BadInput, match="plan file not found"):
         planlib.load(tmp_path / "none.toml")
+def test_dry_run_with_a_bad_plan_is_exit_2_and_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("max_cycles = 6", "max_cycles = -3"))
+    r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", str(bad)], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{bad}: job.max_cycles" in lines[0] and "Traceback" not in r.stderr, r.stderr

@@ -46,7 +46,7 @@ def test_downward_toolpath_bends_down_and_reference_stays_put() -> None:
     p = Plant(quiet())
     p.run_cycle(ramp(25.0))
     d = p.deflection_mm()
-    assert d[-1] < -10.0
+    assert d[-1] < -4.0
     assert abs(d[0]) < 1e-9 and abs(d[1]) < 1e-3  # tracker 1 clamped, tracker 2 = first contact
     assert np.all(np.diff(d[1:]) <= 1e-12) and d[-2] > d[-1]  # monotone toward the free end
     up = Plant(quiet())

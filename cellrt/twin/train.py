@@ -94,6 +94,11 @@ class TrainConfig(Struct, kw_only=True, forbid_unknown_fields=True):
     early_stopping: bool = True
     patience: PosInt = 50  # epochs without a stable validation improvement
     val_parts: Annotated[int, Meta(ge=1)] = 5
+    # Not in the paper: idle cycles as physics knowledge. A cycle with no toolpath leaves the strip
+    # as it is, but a DOE never runs one, so A (the free response) is not pinned down by the data
+    # and an MPC that "holds" a shape pushes on a model that drifts. idle_parts x (training parts)
+    # sequences of one measured shape repeated under u = 0 are added to the training windows.
+    idle_parts: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
     seed: int = 0
     threads: PosInt = 1
     stability: Literal["exact", "lagged"] = "lagged"
@@ -234,7 +239,16 @@ def fit_replicate(
     u_scale = np.sqrt((C[train_idx] ** 2).reshape(-1, C.shape[-1]).mean(axis=0))
     u_scale = np.maximum(u_scale, 1e-6 * max(float(u_scale.max()), 1e-9))
     steps = min(cfg.rollout_steps, data.n_cycles)
-    tr = koopman.windows(xt[train_idx] / x_scale, C[train_idx] / u_scale, steps)
+    xt_tr, c_tr = xt[train_idx], C[train_idx]
+    n_idle = round(cfg.idle_parts * len(train_idx))
+    if n_idle:
+        rng = np.random.default_rng([cfg.seed, replicate, 7])
+        part = rng.integers(0, len(train_idx), n_idle)
+        cycle = rng.integers(0, xt_tr.shape[1], n_idle)
+        xt_idle = np.repeat(xt_tr[part, cycle][:, None, :], xt_tr.shape[1], axis=1)
+        xt_tr = np.concatenate([xt_tr, xt_idle])
+        c_tr = np.concatenate([c_tr, np.zeros((n_idle, *c_tr.shape[1:]))])
+    tr = koopman.windows(xt_tr / x_scale, c_tr / u_scale, steps)
     va = koopman.windows(xt[val_idx] / x_scale, C[val_idx] / u_scale, steps)
     torch_seed = cfg.seed * 1009 + replicate
     res = koopman.fit(cfg, tr, va, cfg.n_modes, C.shape[-1], torch_seed, on_epoch)
@@ -311,6 +325,9 @@ def train(
             "val_multi_step_mae_mm": summary([r.metrics["val_multi_step_mae_mm"] for r in reps]),
             "dmdc_val_one_step_mae_mm": summary([r.metrics["dmdc_val_one_step_mae_mm"] for r in reps]),
             "spectral_radius": summary([r.metrics["spectral_radius"] for r in reps]),
+            # Pooled over every replicate's validation parts (equal counts: the mean of the fractions),
+            # as the paper aggregates its tip errors across the 15 splits.
+            "tip_within_5mm_frac": float(np.mean([r.metrics["tip_within_5mm_frac"] for r in reps])),
             "per_replicate_val_one_step_mae_mm": [r.metrics["val_one_step_mae_mm"] for r in reps],
         }
     header = {

@@ -1,0 +1,98 @@
+"""`cellrt dry-run`, `cellrt fake-cell up`, `cellrt ctl`, `cellrt machine --draw`."""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_PLAN = "plans/large-deformation.toml"
+
+
+def register(sub) -> None:
+    from cellrt.bus_commands import add_bus_args
+
+    p = sub.add_parser("dry-run", help="run a whole job on the fake cell (separate processes, real bus)")
+    p.add_argument("plan", nargs="?", default=DEFAULT_PLAN, help=f"job plan (default {DEFAULT_PLAN})")
+    p.add_argument("--log", metavar="FILE", help="the MCAP log (default logs/<job>-<time>.mcap)")
+    p.add_argument("--no-adapt", action="store_true", help="keep B fixed (no RLS update)")
+    p.add_argument("--seed", type=int, help="fake plant seed (overrides the plan's [fake] seed)")
+    p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
+    p.add_argument("--devices", choices=["fake"], default="fake", help="fake backends (protocol-level fakes: later)")
+    p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.set_defaults(handler="cellrt.job_commands:dry_run_main")
+
+    p = sub.add_parser("fake-cell", help="the fake cell (plant + fake drivers) as processes")
+    fsub = p.add_subparsers(dest="fake_command", metavar="ACTION", required=True)
+    up = fsub.add_parser("up", help="start a router and the fake cell; Ctrl-C stops them")
+    add_bus_args(up)
+    up.add_argument("--plan", help="take the cell id and [fake] plant parameters from a plan")
+    up.add_argument("--seed", type=int, default=0)
+    up.add_argument("--speed", type=float, default=0.0)
+    up.set_defaults(handler="cellrt.job_commands:fake_cell_main")
+
+    p = sub.add_parser("ctl", help="operator commands to a running job: pause, resume, abort")
+    p.add_argument("action", choices=["pause", "resume", "abort"])
+    p.add_argument("--job", default="", help="only this job id (default: whichever job runs on the cell)")
+    p.add_argument("--reason", default="", help="recorded with the request")
+    add_bus_args(p)
+    p.set_defaults(handler="cellrt.job_commands:ctl_main")
+
+    p = sub.add_parser("machine", help="the cycle state machine")
+    p.add_argument("--draw", metavar="FILE", required=True, help="render the diagram (.png/.svg/.pdf; needs graphviz)")
+    p.set_defaults(handler="cellrt.job_commands:machine_main")
+
+
+def dry_run_main(args: argparse.Namespace) -> int:
+    from cellrt.dryrun import DryRunOptions, dry_run
+
+    return dry_run(
+        DryRunOptions(
+            plan=args.plan,
+            log=args.log,
+            adapt=False if args.no_adapt else None,
+            seed=args.seed,
+            speed=args.speed,
+            endpoint=args.bus,
+            quiet=args.quiet,
+        )
+    )
+
+
+def fake_cell_main(args: argparse.Namespace) -> int:
+    import tempfile
+    from pathlib import Path
+
+    from cellrt.bus import default_endpoint
+    from fakes.cell import up
+
+    return up(args.bus or default_endpoint(), args.cell_id, args.plan, args.seed, args.speed,
+              Path(tempfile.mkdtemp(prefix="cellrt-fake-")))
+
+
+def ctl_main(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
+    from cellrt import messages as m
+    from cellrt import topics
+    from cellrt.bus import Bus
+    from cellrt.bus_commands import bus_config
+
+    with Bus(bus_config(args), args.cell_id, topics.OPERATOR) as bus:
+        if topics.RUNTIME not in bus.alive_nodes():
+            sys.stderr.write(f"cellrt ctl: no job is running on cell {args.cell_id}\n")
+            return 1
+        bus.publish(topics.OPERATOR_REQUEST, m.Operator(action=args.action, job_id=args.job, reason=args.reason))
+        time.sleep(0.2)  # let the sample leave before the session closes
+    sys.stderr.write(f"cellrt ctl: {args.action} sent to cell {args.cell_id}\n")
+    return 0
+
+
+def machine_main(args: argparse.Namespace) -> int:
+    import sys
+
+    from cellrt.machine import draw
+
+    path = draw(args.draw)
+    sys.stderr.write(f"cellrt machine: diagram written to {path}\n")
+    return 0

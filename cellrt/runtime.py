@@ -1,0 +1,490 @@
+"""Runs one forming job: drives the cycle machine, talks to the drivers through clients.
+
+The loop (PAPER.md: MPC, Online model updating):
+    measure x_k (Vicon snapshot -> geometry.py) -> compare with the twin's prediction ->
+    RLS update of B when a trigger fires -> stop if max |x_k - r| < tolerance or k = max cycles ->
+    plan with the MPC from z_k = lift(x_k) -> run only the first toolpath (receding horizon)
+
+Everything decided is published on the bus (the recorder is the one writer of the log).
+
+Safety: no motion without a validated toolpath inside the envelope, a live
+recorder and live drivers. Any doubt (a node vanishing, a device refusing or
+failing, a state timing out, a model error beyond the plan's limit, an
+infeasible plan) stops the arm and faults the job; nothing retries a motion.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cellrt import __version__, geometry, topics
+from cellrt import messages as m
+from cellrt.bus import Bus, LivenessWatch
+from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
+from cellrt.contracts import END_BOTH, END_FREE
+from cellrt.errors import BadInput, CellrtError, JobFault
+from cellrt.machine import CycleModel, build
+from cellrt.mpc import CondensedMpc, MpcError, MpcLimits, MpcWeights
+from cellrt.plan import Plan
+from cellrt.twin import chebyshev
+from cellrt.twin.lift import Twin
+from cellrt.twin.rls import Rls, RlsConfig, decide
+from drivers.safety import toolpath_problem
+
+log = logging.getLogger("cellrt.runtime")
+
+REQUIRED_NODES = (*topics.DRIVERS, topics.RECORDER)
+
+
+@dataclass
+class CycleResult:
+    index: int
+    measured_mm: np.ndarray
+    predicted_mm: np.ndarray | None
+    toolpath_mm: np.ndarray | None
+    max_error_mm: float  # max |x - r|
+    rls_updated: bool
+    solve_ms: float
+    compute_ms: float = 0.0
+
+
+@dataclass
+class JobResult:
+    job_id: str
+    outcome: str  # done | faulted | aborted
+    cycles: list[CycleResult] = field(default_factory=list)
+    fault: str = ""
+    state_times_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def final_max_error_mm(self) -> float | None:
+        return self.cycles[-1].max_error_mm if self.cycles else None
+
+
+def make_mpc(plan: Plan, twin: Twin) -> CondensedMpc:
+    mp, env = plan.mpc, plan.envelope
+    # Q = diag(q_lifted for the observables, q_reduced for the PCA states), Q_N = terminal_scale Q.
+    q = np.concatenate([np.full(twin.d_z - len(mp.q_reduced), mp.q_lifted), np.asarray(mp.q_reduced, dtype=float)])
+    weights = MpcWeights(q=q, qn=mp.terminal_scale * q, r=np.full(twin.p, mp.r))
+    limits = MpcLimits(
+        z_min_mm=env.z_min_mm,
+        z_max_mm=env.z_max_mm,
+        coeff_min_mm=np.asarray(mp.coeff_min_mm),
+        coeff_max_mm=np.asarray(mp.coeff_max_mm),
+        end_margin_mm=mp.end_margin_mm,
+        max_change_mm=mp.max_change_mm,
+    )
+    return CondensedMpc(twin.A, twin.B, horizon=mp.horizon, limits=limits, weights=weights, u_scale=twin.u_scale)
+
+
+def check_twin_fits(plan: Plan, twin: Twin, where: str) -> None:
+    if twin.n_x != m.N_TRACKERS:
+        raise BadInput(where, f"twin has {twin.n_x} trackers, the cell measures {m.N_TRACKERS}")
+    if twin.p != m.N_CHEB:
+        raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
+    if len(plan.mpc.q_reduced) != twin.r:
+        raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
+
+
+class Runtime(CycleModel):
+    """One job. Construct, then `run()`; the caller owns the bus and the processes."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        twin: Twin,
+        bus: Bus,
+        *,
+        adapt: bool | None = None,
+        twin_hash: str = "",
+        cell_file: str = "",
+        progress: Callable[[str], None] | None = None,
+        job_id: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.plan = plan
+        self.twin = twin
+        self.bus = bus
+        self.adapt = plan.adaptation.enabled if adapt is None else adapt
+        self.twin_hash = twin_hash
+        self.cell_file = cell_file
+        self.progress = progress or (lambda line: None)
+        self.job_id = job_id or f"{plan.job.name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        self.cancel = threading.Event()  # ends any wait on a device when the job must stop
+        self.cmd = Commander(bus, self.job_id, cancel=self.cancel)
+        self.arm = ArmClient(self.cmd)
+        self.vicon = ViconClient(self.cmd)
+        self.gripper = GripperClient(self.cmd)
+        self.target = np.asarray(plan.target.deflection_mm, dtype=float)
+        self.mpc = make_mpc(plan, twin)
+        a = plan.adaptation
+        self.rls = Rls(
+            B=twin.B,
+            config=RlsConfig(
+                forgetting=a.forgetting,
+                p0=a.p0,
+                p_trace_cap=a.max_p_trace,
+                error_threshold_mm=a.error_trigger_mm,
+                stagnation_threshold_mm=a.stagnation_mm,
+            ),
+        )
+        self.result = JobResult(self.job_id, "running")
+        self.cycle = 0
+        self._fault_cause = ""
+        self._fault_lock = threading.Lock()
+        self._pause = threading.Event()
+        self._resume = threading.Event()
+        self._abort = threading.Event()
+        self._entered = time.monotonic()
+        self._prev_state = "idle"
+        self.machine = build(self, plan.state_timeouts(), after_state_change="_on_state_change")
+        self.z_target = twin.lift(self.target)
+        self.x: np.ndarray | None = None
+        self.x_prev: np.ndarray | None = None
+        self.pred: np.ndarray | None = None
+        self.u_applied: np.ndarray | None = None
+        self.toolpath_applied: np.ndarray | None = None
+        self.last_solve_ms = 0.0
+        self._watch: LivenessWatch | None = None
+
+    # --- events on the bus ------------------------------------------------------------
+
+    def _on_state_change(self, event: Any) -> None:
+        now = time.monotonic()
+        elapsed = now - self._entered
+        src = self._prev_state
+        self.result.state_times_s[src] = self.result.state_times_s.get(src, 0.0) + elapsed
+        self._entered = now
+        self._prev_state = self.state
+        self.bus.publish(
+            topics.RUNTIME_TRANSITION,
+            m.StateTransition(
+                job_id=self.job_id, cycle=self.cycle, source=src, dest=self.state,
+                trigger=event.event.name, elapsed_ms=elapsed * 1e3,
+            ),
+        )
+        if self.state == "fault" and not self._fault_cause:
+            cause = f"state {self.timed_out} timed out" if self.timed_out else "fault"
+            self._raise_fault(cause, from_machine=True)
+
+    def _on_operator(self, msg: m.Operator, key: str) -> None:
+        if msg.job_id and msg.job_id != self.job_id:
+            return
+        log.info("operator: %s %s", msg.action, msg.reason)
+        if msg.action == "pause":
+            self._resume.clear()
+            self._pause.set()
+        elif msg.action == "resume":
+            self._pause.clear()
+            self._resume.set()
+        elif msg.action == "abort":
+            self._abort.set()
+            self._resume.set()
+            self.cancel.set()
+            threading.Thread(target=self._stop_arm, name="abort-stop", daemon=True).start()
+
+    def _on_node_lost(self, node: str) -> None:
+        if node in REQUIRED_NODES and self.result.outcome == "running" and self.state not in ("idle", "done"):
+            self._raise_fault(f"{node} vanished from the bus", from_machine=False)
+
+    def _on_device_fault(self, msg: m.Fault, key: str) -> None:
+        if msg.severity == "fault" and self.state not in ("idle", "done", "fault", "aborted"):
+            self._raise_fault(f"{msg.node} reported {msg.cause}: {msg.detail}", from_machine=False)
+
+    # --- faults ------------------------------------------------------------------------
+
+    def _stop_arm(self) -> None:
+        if topics.ARM in (self._watch.alive if self._watch else {topics.ARM}):
+            try:
+                self.arm.stop(timeout_s=1.0)
+            except Exception as e:  # the arm may be the thing that failed
+                log.error("could not command the arm to stop: %s", e)
+
+    def _raise_fault(self, cause: str, from_machine: bool) -> None:
+        """Record the first cause, stop the arm at once, and end any wait on a device."""
+        with self._fault_lock:
+            if self._fault_cause:
+                return
+            self._fault_cause = cause
+        log.error("FAULT in %s: %s", self.state, cause)
+        self.cancel.set()
+        threading.Thread(target=self._stop_arm, name="fault-stop", daemon=True).start()
+        try:
+            self.bus.publish(
+                topics.fault_key(self.bus.cell_id, topics.RUNTIME),
+                m.Fault(job_id=self.job_id, node=topics.RUNTIME, state=self.state, cause=cause),
+            )
+        except Exception as e:
+            log.error("could not publish the fault: %s", e)
+
+    def _check(self) -> None:
+        """Between steps: a fault or an abort raised elsewhere ends the job here."""
+        if self._fault_cause:
+            raise JobFault(self._fault_cause)
+        if self._abort.is_set():
+            raise _Aborted()
+
+    # --- the job -------------------------------------------------------------------------
+
+    def run(self) -> JobResult:
+        self.bus.subscribe(topics.OPERATOR_REQUEST, m.Operator, self._on_operator)
+        self.bus.subscribe(f"cell/{self.bus.cell_id}/*/{topics.FAULT_NAME}", m.Fault, self._on_device_fault)
+        self._watch = LivenessWatch(self.bus, on_lost=self._on_node_lost)
+        self.bus.declare_alive()
+        try:
+            self._job()
+            self.result.outcome = "done"
+        except _Aborted:
+            self.result.outcome = "aborted"
+            if self.state not in ("aborted", "fault", "done"):
+                self.abort()  # type: ignore[attr-defined]
+            self._stop_arm()
+        except (JobFault, DeviceError, MpcError, CellrtError) as e:
+            self.result.outcome = "faulted"
+            self._raise_fault(self._fault_cause or str(e), from_machine=False)
+            self.result.fault = self._fault_cause
+            if self.state not in ("fault", "aborted", "done"):
+                self.fault()  # type: ignore[attr-defined]
+        except BaseException as e:  # a bug or Ctrl-C: still a safe stop, still a closed log
+            self.result.outcome = "aborted" if isinstance(e, KeyboardInterrupt) else "faulted"
+            self._raise_fault(f"{type(e).__name__}: {e}", from_machine=False)
+            self.result.fault = self._fault_cause
+            if self.state not in ("fault", "aborted", "done"):
+                self.fault()  # type: ignore[attr-defined]
+            self._finish()
+            raise
+        self._finish()
+        return self.result
+
+    def _finish(self) -> None:
+        self.cancel.set()
+        fin = self.result.final_max_error_mm
+        self.bus.publish(
+            topics.RUNTIME_JOB_END,
+            m.JobEnd(
+                job_id=self.job_id,
+                outcome=self.result.outcome,
+                cycles=max(0, len(self.result.cycles) - 1),
+                final_max_error_mm=None if fin is None else float(fin),
+                detail=self.result.fault,
+            ),
+        )
+        # Disarm with fresh waits (the job's own waits are cancelled by now).
+        closing = self.cmd.without_cancel()
+        for node in topics.DRIVERS:
+            try:
+                closing.send(node, "disarm", 1.0)
+            except Exception:
+                pass
+
+    def _job(self) -> None:
+        self.bus.publish(
+            topics.RUNTIME_JOB,
+            m.JobMetadata(
+                job_id=self.job_id,
+                name=self.plan.job.name,
+                cell_id=self.bus.cell_id,
+                software_version=__version__,
+                plan_toml=self.plan.text,
+                cell_file=self.cell_file,
+                twin_hash=self.twin_hash,
+                twin_path=str(self.plan.twin_path),
+            ),
+        )
+        self.start()  # type: ignore[attr-defined]
+        self._preflight()
+        self.preflight_ok()  # type: ignore[attr-defined]
+        self.progress(f"job {self.job_id}: preflight ok")
+        self._capture()
+        self._record_cycle(None)
+        self.captured_initial()  # type: ignore[attr-defined]
+        while True:
+            self._check()
+            if self._finished():
+                self.finish()  # type: ignore[attr-defined]
+                return
+            self._plan()
+            self._check()
+            if self._pause.is_set():
+                self.pause()  # type: ignore[attr-defined]
+                self.progress("paused: waiting for `cellrt ctl resume` (or abort)")
+                self._resume.wait()
+                self._check()
+                self.resume()  # type: ignore[attr-defined]
+            else:
+                self.planned()  # type: ignore[attr-defined]
+            self.cycle += 1
+            self._motion()
+            self._capture()
+            self.captured()  # type: ignore[attr-defined]
+            self._update()
+            self.updated()  # type: ignore[attr-defined]
+
+    def _timeout(self, state: str) -> float:
+        return self.plan.state_timeouts()[state]
+
+    def _preflight(self) -> None:
+        missing = self.bus.wait_for(set(REQUIRED_NODES), self._timeout("preflight") / 2)
+        if missing:
+            raise JobFault(f"preflight: not alive on the bus: {', '.join(sorted(missing))}")
+        self._check()
+        problem = toolpath_problem(_toolpath(np.zeros(m.N_CHEB), self.job_id, 0), self.plan.envelope.z_min_mm,
+                                   self.plan.envelope.z_max_mm)
+        if problem:
+            raise JobFault(f"preflight: envelope: {problem}")
+        for client in (self.arm, self.vicon, self.gripper):
+            client.arm(timeout_s=2.0)
+        self._check()
+
+    def _capture(self) -> None:
+        t = self._timeout("capture")
+        snap = self.vicon.capture(self.plan.motion.capture_frames, timeout_s=t)
+        self._check()
+        self._measured(snap)
+
+    def _measured(self, snap: m.Snapshot) -> None:
+        """The measurement x_k, computed from the snapshot's markers exactly as on the cell."""
+        try:
+            x, _diag = geometry.deflection_from_markers(snap.markers)
+        except BadInput as e:
+            raise JobFault(f"capture: the snapshot's markers make no coupon frame: {e}") from None
+        self.x_prev, self.x = self.x, x
+        snap = m.Snapshot(
+            job_id=self.job_id, cycle=self.cycle, deflection_mm=x, frames=snap.frames,
+            spread_mm=snap.spread_mm, markers=snap.markers,
+        )
+        self.bus.publish(topics.RUNTIME_SNAPSHOT, snap)
+
+    def _max_error(self) -> float:
+        assert self.x is not None
+        return float(np.max(np.abs(self.x - self.target)))
+
+    def _finished(self) -> bool:
+        err = self._max_error()
+        if err < self.plan.job.tolerance_mm:
+            self.progress(f"cycle {self.cycle}: max error {err:.2f} mm < tolerance {self.plan.job.tolerance_mm} mm: done")
+            return True
+        if self.cycle >= self.plan.job.max_cycles:
+            self.progress(f"cycle {self.cycle}: max cycles reached, max error {err:.2f} mm")
+            return True
+        return False
+
+    def _plan(self) -> None:
+        assert self.x is not None
+        t0 = time.perf_counter()
+        z0 = self.twin.lift(self.x)
+        prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
+        try:
+            res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev)
+        except MpcError as e:
+            raise JobFault(f"plan: {e}") from None
+        u = res.first_coeffs_mm
+        tp = _toolpath(u, self.job_id, self.cycle + 1)
+        problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
+        if problem:  # the MPC's constraints should make this impossible: never move on a doubt
+            raise JobFault(f"plan: the planned toolpath fails its check: {problem}")
+        self.pred = self.twin.decode(self.twin.step(z0, u))
+        self.u_applied = u
+        self.toolpath_applied = np.asarray(tp.z_mm)
+        self.last_solve_ms = res.solve_ms
+        preds = [self.twin.decode(z) for z in res.z_pred[1:]]
+        self.bus.publish(
+            topics.RUNTIME_PLAN,
+            m.PlanResult(
+                job_id=self.job_id, cycle=self.cycle + 1, status=res.status, coeffs=res.coeffs_mm,
+                toolpaths_mm=res.toolpaths_mm, predicted_mm=preds, objective=float(res.objective),
+                iterations=int(res.iterations), solve_ms=float(res.solve_ms),
+            ),
+        )
+        self.bus.publish(
+            topics.RUNTIME_PREDICTION,
+            m.TwinPrediction(job_id=self.job_id, cycle=self.cycle + 1, predicted_mm=self.pred,
+                             reduced=self.twin.reduced(self.twin.step(z0, u)), coeffs=u),
+        )
+        self._tp = tp
+        self._plan_ms = (time.perf_counter() - t0) * 1e3
+
+    def _motion(self) -> None:
+        tp = self._tp
+        self.arm.home(timeout_s=self._timeout("home"))
+        self._check()
+        self.homed()  # type: ignore[attr-defined]
+        self.gripper.grip(END_BOTH, timeout_s=self._timeout("grip"))
+        self._check()
+        self.gripped()  # type: ignore[attr-defined]
+        self.bus.publish(topics.ARM_TOOLPATH, tp)
+        limit = self.plan.motion.force_limit_n
+        self.arm.run_toolpath(tp, self._timeout("stream"), limit, "forward")
+        self._check()
+        self.streamed()  # type: ignore[attr-defined]
+        self.arm.run_toolpath(tp, self._timeout("return"), limit, "return")
+        self._check()
+        self.returned()  # type: ignore[attr-defined]
+        self.gripper.release(END_FREE, timeout_s=self._timeout("release"))
+        self._check()
+        self.released()  # type: ignore[attr-defined]
+
+    def _update(self) -> None:
+        """Compare with the prediction, adapt B if a trigger fires, record the cycle."""
+        assert self.x is not None and self.x_prev is not None and self.pred is not None and self.u_applied is not None
+        t0 = time.perf_counter()
+        d = decide(self.x, self.pred, self.x_prev, self.plan.adaptation.error_trigger_mm, self.plan.adaptation.stagnation_mm)
+        limit = self.plan.motion.max_model_error_mm
+        if limit is not None and d.max_error_mm > limit:
+            raise JobFault(
+                f"update: the twin's prediction is {d.max_error_mm:.2f} mm off the measurement "
+                f"(limit {limit} mm): the model no longer describes the strip"
+            )
+        updated = False
+        if self.adapt and d.update:
+            delta = self.rls.update_from_measurement(self.twin, self.x_prev, self.u_applied, self.x)
+            self.twin = self.twin.with_B(self.rls.B)
+            self.mpc.set_b(self.rls.B)
+            updated = True
+            self.bus.publish(
+                topics.RUNTIME_RLS,
+                m.RlsUpdate(
+                    job_id=self.job_id, cycle=self.cycle, trigger=d.trigger, max_error_mm=d.max_error_mm,
+                    max_change_mm=min(d.max_change_mm, 1e9), delta_b=delta, b_after=self.rls.B,
+                    p_after=self.rls.P, p_trace=float(np.trace(self.rls.P)),
+                ),
+            )
+        self._record_cycle(self.pred, updated, (time.perf_counter() - t0) * 1e3)
+        err = self._max_error()
+        self.progress(
+            f"cycle {self.cycle}/{self.plan.job.max_cycles}: max error {err:.2f} mm, "
+            f"prediction off by {d.max_error_mm:.2f} mm" + (f", RLS update ({d.trigger})" if updated else "")
+        )
+
+    def _record_cycle(self, predicted: np.ndarray | None, updated: bool = False, update_ms: float = 0.0) -> None:
+        assert self.x is not None
+        err = self._max_error()
+        tp = self.toolpath_applied if self.cycle > 0 else None
+        rec = CycleResult(self.cycle, self.x.copy(), None if predicted is None else predicted.copy(), tp, err, updated,
+                          self.last_solve_ms if self.cycle > 0 else 0.0,
+                          (getattr(self, "_plan_ms", 0.0) + update_ms) if self.cycle > 0 else 0.0)
+        self.result.cycles.append(rec)
+        self.bus.publish(
+            topics.RUNTIME_CYCLE,
+            m.CycleRecord(
+                job_id=self.job_id, cycle=self.cycle, toolpath_mm=tp, measured_mm=self.x,
+                predicted_mm=predicted, max_error_mm=err, rls_updated=updated, solve_ms=rec.solve_ms,
+            ),
+        )
+
+
+class _Aborted(Exception):
+    pass
+
+
+def _toolpath(u: np.ndarray, job_id: str, cycle: int) -> m.Toolpath:
+    z = chebyshev.evaluate(u)
+    return m.Toolpath(job_id=job_id, cycle=cycle, y_mm=chebyshev.y_grid(), z_mm=z, coeffs=np.asarray(u, dtype=float))

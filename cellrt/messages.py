@@ -212,6 +212,7 @@ class JobMetadata(Message, kw_only=True):
     twin_hash: str = ""
     twin_path: str = ""
     resumed_from: str = ""
+    adapt: bool = True  # RLS adaptation of B on (the plan's setting or --no-adapt)
 
 
 class CycleRecord(Message, kw_only=True):

@@ -297,6 +297,7 @@ class Runtime(CycleModel):
                 cell_file=self.cell_file,
                 twin_hash=self.twin_hash,
                 twin_path=str(self.plan.twin_path),
+                adapt=self.adapt,
             ),
         )
         self.start()  # type: ignore[attr-defined]

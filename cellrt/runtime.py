@@ -243,11 +243,13 @@ class Runtime(CycleModel):
             self._job()
             self.result.outcome = "done"
         except _Aborted:
-            self.result.outcome = "aborted"
-            if self.state not in ("aborted", "fault", "done"):
-                self.abort()  # type: ignore[attr-defined]
-            self._stop_arm()
+            self._aborted()
         except (JobFault, DeviceError, MpcError, CellrtError) as e:
+            if self._abort.is_set() and not self._fault_cause:
+                # The operator's abort cancelled the wait on a device: an abort, not a fault.
+                self._aborted()
+                self._finish()
+                return self.result
             self.result.outcome = "faulted"
             self._raise_fault(self._fault_cause or str(e), from_machine=False)
             self.result.fault = self._fault_cause
@@ -263,6 +265,13 @@ class Runtime(CycleModel):
             raise
         self._finish()
         return self.result
+
+    def _aborted(self) -> None:
+        self.result.outcome = "aborted"
+        self.result.fault = "aborted by the operator"
+        if self.state not in ("aborted", "fault", "done"):
+            self.abort()  # type: ignore[attr-defined]
+        self._stop_arm()
 
     def _finish(self) -> None:
         self.cancel.set()
@@ -314,6 +323,7 @@ class Runtime(CycleModel):
                 return
             self._plan()
             self._check()
+            self.cycle += 1  # from here on every transition belongs to the cycle being formed
             if self._pause.is_set():
                 self.pause()  # type: ignore[attr-defined]
                 self.progress("paused: waiting for `cellrt ctl resume` (or abort)")
@@ -322,7 +332,6 @@ class Runtime(CycleModel):
                 self.resume()  # type: ignore[attr-defined]
             else:
                 self.planned()  # type: ignore[attr-defined]
-            self.cycle += 1
             self._motion()
             self._capture()
             self.captured()  # type: ignore[attr-defined]

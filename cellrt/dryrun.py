@@ -76,6 +76,14 @@ def _free_endpoint() -> str:
 
 
 def dry_run(opts: DryRunOptions) -> int:
+    code, result, log_path, wall = run_job(opts)
+    if result is not None:
+        _summary(result, log_path, wall)
+    return code
+
+
+def run_job(opts: DryRunOptions):
+    """The whole dry run; returns (exit code, JobResult or None, log path, wall seconds)."""
     from cellrt.runtime import Runtime
     from fakes.cell import FakeCellConfig, start, start_router
 
@@ -112,9 +120,8 @@ def dry_run(opts: DryRunOptions) -> int:
         raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); its output is in {child_logs}")
     wall = time.monotonic() - t_start
     if result is None:
-        return 1
-    _summary(result, log_path, wall)
-    return 0 if result.outcome == "done" else 1
+        return 1, None, log_path, wall
+    return (0 if result.outcome == "done" else 1), result, log_path, wall
 
 
 def _summary(result, log_path: Path, wall_s: float) -> None:

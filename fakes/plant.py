@@ -136,8 +136,6 @@ class PlantParams:
     hardening: float = 0.06
     passes_per_cycle: int = 2
     contact_mm: float = 8.0
-    # The compliant gripper gives under load: the stroke it transmits saturates (0 = rigid).
-    gripper_give_mm: float = 0.0
     # scatter
     yield_spread: float = 0.10
     hardening_spread: float = 0.05
@@ -445,11 +443,7 @@ class Plant:
 
     def trial_curvature(self, z_mm: np.ndarray, jitter: float = 1.0) -> np.ndarray:
         """kappa_e (1/mm) that a toolpath imposes on the nodes, relative to the current shape."""
-        m = self._ops.stroke @ z_mm
-        sat = self.params.gripper_give_mm
-        if sat > 0:  # m_sat tanh(m / m_sat): linear for small strokes, limited for deep ones
-            m = sat * np.tanh(m / sat)
-        return m * (jitter * self._gain)
+        return (self._ops.stroke @ z_mm) * (jitter * self._gain)
 
     def run_cycle(self, z_mm: np.ndarray) -> None:
         """One forward + return pass along the toolpath z (mm at y_grid()), then release (springback)."""

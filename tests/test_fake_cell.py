@@ -74,3 +74,13 @@ def test_sigkill_of_a_fake_driver_is_seen(cell, victim):
         assert lost.wait(2.0)
         assert time.monotonic() - t0 < 0.5
         assert victim not in bus.alive_nodes()
+
+
+def test_fake_cell_up_command_serves_until_sigterm():
+    ep = procs.endpoint()
+    p = procs.cellrt("fake-cell", "up", "--bus", ep, "--seed", "4")
+    line = p.stdout.readline().decode()
+    assert f"fake cell cell1 up on {ep}" in line, p.stderr.read().decode()
+    with Bus(BusConfig.client(ep), "cell1", "probe") as bus:
+        assert bus.wait_for(set(NODES), 5.0) == set()
+    assert procs.stop(p, timeout=15) == 0

@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, str] = {
     "mpc": "cellrt.benchmarks.mpc",
     "cycle": "cellrt.benchmarks.cycle",
     "dry_run": "cellrt.benchmarks.cycle:run_dry_run",
+    "audit": "cellrt.benchmarks.audit",
 }
 
 

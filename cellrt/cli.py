@@ -25,6 +25,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "cellrt.doe_commands",
     "cellrt.job_commands",
     "cellrt.twin_commands",
+    "cellrt.audit_commands",
 )
 
 

@@ -10,6 +10,7 @@ Ctrl-C and on any fault.
 from __future__ import annotations
 
 import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -21,6 +22,7 @@ from cellrt.bus import Bus, BusConfig
 from cellrt.errors import BadInput, CellrtError
 from cellrt.launch import ProcessGroup
 from cellrt.recorder import default_log_path
+from cellrt.topics import DRIVERS
 
 log = logging.getLogger("cellrt.dryrun")
 
@@ -35,6 +37,9 @@ class DryRunOptions:
     endpoint: str | None = None
     quiet: bool = False
     log_dir: str = "logs"
+    devices: str = "fake"  # fake backends, or "protocol": real drivers against the protocol-level fakes
+    resume_log: str | None = None  # continue the interrupted job of this log
+    accept_mismatch: bool = False  # resume even if the re-sync finds the strip elsewhere
 
 
 @dataclass
@@ -44,27 +49,71 @@ class Prepared:
     twin_hash: str
     plant: dict
     seed: int
+    resume: object = None  # cellrt.resume.ResumePoint
 
 
 def prepare(opts: DryRunOptions) -> Prepared:
     """Load and check every input; raises BadInput (exit 2) before anything starts."""
+    from cellrt.mpc import MpcInfeasible
     from cellrt.runtime import check_twin_fits, make_mpc
     from cellrt.twin import twinfile
     from fakes.plant import PlantParams
 
-    plan = planlib.load(opts.plan)
+    point = None
+    if opts.resume_log:
+        from cellrt import resume
+
+        point = resume.read(opts.resume_log)
+        job = point.job
+        # The plan the job ran with, from the log (never re-read from a file that may have changed).
+        plan = planlib.loads(job.plan_toml, f"{opts.resume_log}: plan")
+        plan.text, plan.path = job.plan_toml, str(opts.resume_log)
+        plan.job.twin = job.twin_path
+        if opts.seed is None and "seed" in point.options:
+            opts.seed = int(point.options["seed"])
+        if opts.adapt is None:
+            opts.adapt = job.adapt
+    else:
+        plan = planlib.load(opts.plan)
     if plan.job.kind != "mpc":
         raise BadInput(f"{plan.path}: job.kind", "dry-run runs closed-loop (mpc) jobs; a sequence plan is for `cellrt doe --simulate`")
     twin_path = plan.twin_path
     twin = twinfile.load(twin_path)
     check_twin_fits(plan, twin, str(twin_path))
     fake = dict(plan.fake)
-    seed = int(opts.seed if opts.seed is not None else fake.pop("seed", 0))
+    seed = opts.seed if opts.seed is not None else fake.pop("seed", 0)
     fake.pop("seed", None)
+    # A seed that is no integer was a ValueError traceback; a negative one passed and killed the
+    # fake world after the processes had started. Both are bad input (tests/bad_inputs).
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        where = "--seed" if opts.seed is not None else f"{plan.path}: fake.seed"
+        raise BadInput(where, f"expected an integer >= 0, got {seed!r}")
     PlantParams.from_dict(fake, f"{plan.path}: fake")
-    mpc = make_mpc(plan, twin)
-    mpc.raise_if_infeasible(None)  # an envelope the planner cannot meet is the plan's fault: exit 2
-    return Prepared(plan, twin, twinfile.file_hash(twin_path), fake, seed)
+    try:
+        mpc = make_mpc(plan, twin)
+        mpc.raise_if_infeasible(None)  # an envelope the planner cannot meet is the plan's fault: exit 2
+    except MpcInfeasible as e:  # its message named neither the plan file nor the keys: name both
+        raise BadInput(f"{plan.path}: {_plan_keys(e.conflicts)}", str(e)) from None
+    except BadInput as e:  # the planner's own checks say "mpc.<field>": add the plan file
+        raise BadInput(f"{plan.path}: {e.where}", e.problem) from None
+    twin_hash = twinfile.file_hash(twin_path)
+    if point is not None and point.job.twin_hash and point.job.twin_hash != twin_hash:
+        raise BadInput(str(twin_path), f"has changed since the job ran (hash {twin_hash[:12]}, the log says {point.job.twin_hash[:12]})")
+    return Prepared(plan, twin, twin_hash, fake, seed, point)
+
+
+def _plan_keys(conflicts: tuple[str, ...]) -> str:
+    """The plan keys behind the MPC's conflicting constraint groups (h2, z(0) = 0, has no key)."""
+    from cellrt import mpc
+
+    keys = {
+        mpc.ENVELOPE: "envelope",
+        mpc.G2: "mpc.end_margin_mm",
+        mpc.BOX: "mpc.coeff_min_mm/coeff_max_mm",
+        mpc.CHANGE: "mpc.max_change_mm",
+    }
+    named = [keys[c] for c in keys if c in conflicts]
+    return ", ".join(named) or "mpc"
 
 
 def _free_endpoint() -> str:
@@ -90,7 +139,17 @@ def run_job(opts: DryRunOptions):
     t_start = time.monotonic()
     prep = prepare(opts)
     plan = prep.plan
-    log_path = Path(opts.log) if opts.log else default_log_path(plan.job.name, opts.log_dir)
+    point = prep.resume
+    if opts.log:
+        log_path = Path(opts.log)
+    elif point is not None:
+        log_path = default_log_path(f"{plan.job.name}-resumed", str(point.log.parent))
+    else:
+        log_path = default_log_path(plan.job.name, opts.log_dir)
+    # The fake strip persists next to its log, like a real strip stays in the cell across a crash.
+    strip = Path(point.options["strip_state"]) if point is not None and point.options.get("strip_state") else (
+        log_path.with_name(log_path.name.removesuffix(".mcap") + ".strip.npz"))
+    options = {"devices": opts.devices, "seed": prep.seed, "speed": opts.speed, "strip_state": str(strip)}
     endpoint = opts.endpoint or _free_endpoint()
     cell_id = plan.job.cell_id
     say = (lambda line: None) if opts.quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
@@ -100,11 +159,21 @@ def run_job(opts: DryRunOptions):
         try:
             start_router(group, endpoint)
             recorder = group.start_cellrt("recorder", "record", "--bus", endpoint, "--cell-id", cell_id, "--out", str(log_path))
-            start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                        (plan.envelope.z_min_mm, plan.envelope.z_max_mm)))
-            say(f"fake cell up on {endpoint}; recording to {log_path}")
+            cell_text = ""
+            if opts.devices == "protocol":
+                from fakes.protocol_cell import ProtocolCellConfig
+                from fakes.protocol_cell import start as start_protocol
+
+                pcell = start_protocol(group, ProtocolCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
+                                                                 work_dir=child_logs, state_file=strip))
+                cell_text = pcell.cell_file.read_text()
+            else:
+                start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
+                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip))
+            say(f"{opts.devices} cell up on {endpoint}; recording to {log_path}")
             with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
-                rt = Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say)
+                rt = Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
+                             options=options, resume=point, confirm=_confirm(opts), cell_file=cell_text)
                 say(f"job {rt.job_id}: {plan.job.name}, adaptation {'on' if rt.adapt else 'off'}, seed {prep.seed}")
                 try:
                     result = rt.run()
@@ -113,15 +182,34 @@ def run_job(opts: DryRunOptions):
                     say("interrupted: arm stopped, closing the log")
                 time.sleep(0.3)  # let the last records reach the recorder
         finally:
+            group.stop(list(DRIVERS))  # drivers first: they stop their devices while the devices still answer
             group.stop([c.name for c in group.children if c.name not in ("recorder", "router")])
             group.stop(["recorder"], grace_s=20.0)
             group.stop(["router"])
     if recorder.proc.returncode not in (0, None):
         raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); its output is in {child_logs}")
+    # The children's output is kept only to explain a failed recorder (above). Left behind, one
+    # directory per job piles up in the temp dir (tests/test_soak.py found it).
+    shutil.rmtree(child_logs, ignore_errors=True)
     wall = time.monotonic() - t_start
     if result is None:
         return 1, None, log_path, wall
     return (0 if result.outcome == "done" else 1), result, log_path, wall
+
+
+def _confirm(opts: DryRunOptions):
+    """Ask the operator at a terminal; without one, only --accept-mismatch says yes."""
+
+    def ask(question: str) -> bool:
+        if opts.accept_mismatch:
+            return True
+        if not sys.stdin.isatty():
+            return False
+        sys.stderr.write(f"{question} [y/N] ")
+        sys.stderr.flush()
+        return sys.stdin.readline().strip().lower() in ("y", "yes")
+
+    return ask
 
 
 def _summary(result, log_path: Path, wall_s: float) -> None:

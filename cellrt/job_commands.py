@@ -16,10 +16,19 @@ def register(sub) -> None:
     p.add_argument("--no-adapt", action="store_true", help="keep B fixed (no RLS update)")
     p.add_argument("--seed", type=int, help="fake plant seed (overrides the plan's [fake] seed)")
     p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
-    p.add_argument("--devices", choices=["fake"], default="fake", help="fake backends (protocol-level fakes: later)")
+    p.add_argument("--devices", choices=["fake"], default="fake", help="fake backends")
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(handler="cellrt.job_commands:dry_run_main")
+
+    p = sub.add_parser("resume", help="continue an interrupted job from its log (re-syncs before any motion)")
+    p.add_argument("log", metavar="LOG", help="the interrupted job's MCAP log (.mcap or .mcap.part)")
+    p.add_argument("--log", dest="new_log", metavar="FILE", help="the new log (default <job>-resumed-<time>.mcap)")
+    p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
+    p.add_argument("--accept-mismatch", action="store_true", help="continue even if the re-sync finds the strip elsewhere")
+    p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.set_defaults(handler="cellrt.job_commands:resume_main")
 
     p = sub.add_parser("fake-cell", help="the fake cell (plant + fake drivers) as processes")
     fsub = p.add_subparsers(dest="fake_command", metavar="ACTION", required=True)
@@ -54,6 +63,18 @@ def dry_run_main(args: argparse.Namespace) -> int:
             speed=args.speed,
             endpoint=args.bus,
             quiet=args.quiet,
+            devices=args.devices,
+        )
+    )
+
+
+def resume_main(args: argparse.Namespace) -> int:
+    from cellrt.dryrun import DryRunOptions, dry_run
+
+    return dry_run(
+        DryRunOptions(
+            plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet,
+            resume_log=args.log, accept_mismatch=args.accept_mismatch,
         )
     )
 

@@ -50,6 +50,9 @@ TRANSITIONS: tuple[tuple[str, str | list[str], str], ...] = (
     ("released", "release", "capture"),
     ("captured", "capture", "update"),
     ("updated", "update", "plan"),
+    # Resuming an interrupted job: re-sync before any motion (home, re-grip, release, re-capture).
+    ("rehome", "preflight", "home"),
+    ("regripped", "grip", "release"),
     ("fault", ["idle", *WORKING, "paused"], "fault"),
     ("abort", ["idle", *WORKING, "paused"], "aborted"),
 )

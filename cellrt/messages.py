@@ -213,6 +213,7 @@ class JobMetadata(Message, kw_only=True):
     twin_path: str = ""
     resumed_from: str = ""
     adapt: bool = True  # RLS adaptation of B on (the plan's setting or --no-adapt)
+    options: dict[str, str | int | float | bool] = {}  # how it was started (seed, speed, devices, ...)
 
 
 class CycleRecord(Message, kw_only=True):
@@ -327,6 +328,8 @@ def decode(data: bytes | memoryview, cls: type[Message], where: str = "") -> Mes
         raise BadInput(where or cls.__name__, f"invalid {cls.__name__}: {e}") from None
     except msgspec.DecodeError as e:
         raise BadInput(where or cls.__name__, f"not a JSON {cls.__name__}: {e}") from None
+    except RecursionError:  # deeply nested JSON in a free-form field (Reply.result): was uncaught
+        raise BadInput(where or cls.__name__, f"not a JSON {cls.__name__}: nested too deeply") from None
 
 
 def validate(msg: Message) -> Message:

@@ -728,6 +728,9 @@ class CondensedMpc(_Problem):
         if warm_start and self._x_prev is not None:
             self._solver.warm_start(x=self._x_prev, y=self._y_prev)
         elif not warm_start:
+            # A cold solve forgets the solver's history, rho included (OSQP adapts it during a
+            # solve and keeps it): the same problem then gets the same answer, bit for bit.
+            self._solver.update_settings(rho=float(self.settings.get("rho", 0.1)))
             self._solver.warm_start(x=np.zeros(self.nv), y=np.zeros(self.n * self.m_move))
         w, y, info, stages, kkt = self._staged_solve(q, lo, hi, z_prev)
         self._x_prev = self._shift(w, self.m)

@@ -78,6 +78,7 @@ class MotionSection(_S, kw_only=True):
     force_limit_n: PosFloat = 400.0
     capture_frames: Annotated[int, Meta(ge=1, le=1000)] = 10
     max_model_error_mm: PosFloat | None = None
+    resync_limit_mm: PosFloat = 3.0  # a resumed job continues only if the strip is where the log says
 
 
 class SequencePart(_S, kw_only=True):
@@ -150,9 +151,11 @@ def _key_path(msg: str) -> tuple[str, str]:
 def loads(text: str, where: str = "plan") -> Plan:
     try:
         raw = tomllib.loads(text)
+        _finite(raw, "", where)
     except tomllib.TOMLDecodeError as e:
         raise BadInput(where, f"not valid TOML: {e}") from None
-    _finite(raw, "", where)
+    except RecursionError:  # arrays nested thousands deep: was a traceback (tests/bad_inputs)
+        raise BadInput(where, "not valid TOML: nested too deeply") from None
     try:
         plan = msgspec.convert(raw, Plan)
     except msgspec.ValidationError as e:

@@ -185,6 +185,9 @@ class Recorder:
             except Exception as e:
                 log.error("bad job metadata on %s: %s", r.key, e)
                 return
+            # mcap writes metadata straight to the file, ahead of the chunk still open: close that
+            # chunk first so the file order is the order things happened.
+            self.sink.maybe_flush(force=True)
             self.sink.add_metadata(
                 "job",
                 {
@@ -209,8 +212,10 @@ class Recorder:
             except Exception as e:
                 log.error("bad cycle record on %s: %s", r.key, e)
                 return
+            # Flush first (the cycle's messages precede its record on disk), then the record itself
+            # goes straight to the file: a finished cycle is on disk before the next motion.
+            self.sink.maybe_flush(force=True)
             self.sink.add_metadata(f"cycle-{rec.cycle}", {"job_id": rec.job_id, "record": r.payload.decode()})
-            self.sink.maybe_flush(force=True)  # a finished cycle is on disk before the next motion
 
     def _drain(self) -> None:
         next_stats = time.monotonic() + self._stats_period_s
@@ -227,6 +232,7 @@ class Recorder:
                     self.counts.written += 1
                     if r.type_name in ("JobMetadata", "CycleRecord"):
                         self._handle_special(r)
+                    self._foxglove_extras(r)
                 else:
                     self.sink.maybe_flush()
                 if time.monotonic() >= next_stats:
@@ -235,6 +241,29 @@ class Recorder:
         except BaseException as e:  # a full disk must not go unnoticed: stop being alive
             self._error = e
             log.exception("recorder writer failed")
+
+    # --- Foxglove extras (the mapping lives in cellrt.export; kept apart from the write path above) ---
+
+    def _foxglove_extras(self, r: Received) -> None:
+        """foxglove.Log / foxglove.SceneUpdate channels beside the bus channels, and the twin file attached."""
+        try:
+            from cellrt import export
+
+            mapper = getattr(self, "_fox_mapper", None)
+            if mapper is None:
+                mapper = self._fox_mapper = export.FoxgloveMapper()
+            type_name = r.type_name or self._type_of(r.key)
+            if type_name == "JobMetadata" and not getattr(self, "_twin_attached", False):
+                self._twin_attached = export.attach_twin(self.sink, r.payload)
+            for fm in mapper.map(r.key, type_name, r.payload, r.recv_ns):
+                if fm.schema_name not in self.sink._schemas:
+                    self.sink._schemas[fm.schema_name] = self.sink._writer.register_schema(
+                        name=fm.schema_name, encoding="jsonschema",
+                        data=json.dumps(export.FOXGLOVE_SCHEMAS[fm.schema_name]).encode(),
+                    )
+                self.sink.write(fm.topic, fm.schema_name, fm.data, r.recv_ns, _stamp(r))
+        except Exception as e:  # a view of the data must never cost the data itself
+            log.warning("foxglove extras for %s failed: %s", r.key, e)
 
     def _type_of(self, key: str) -> str:
         cls = topics.type_for_key(key)

@@ -34,6 +34,7 @@ from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
 from cellrt.mpc import CondensedMpc, MpcError, MpcLimits, MpcWeights
 from cellrt.plan import Plan
+from cellrt.resume import ResumePoint
 from cellrt.twin import chebyshev
 from cellrt.twin.lift import Twin
 from cellrt.twin.rls import Rls, RlsConfig, decide
@@ -108,6 +109,9 @@ class Runtime(CycleModel):
         cell_file: str = "",
         progress: Callable[[str], None] | None = None,
         job_id: str | None = None,
+        options: dict[str, Any] | None = None,
+        resume: ResumePoint | None = None,
+        confirm: Callable[[str], bool] | None = None,
     ) -> None:
         super().__init__()
         self.plan = plan
@@ -117,9 +121,17 @@ class Runtime(CycleModel):
         self.twin_hash = twin_hash
         self.cell_file = cell_file
         self.progress = progress or (lambda line: None)
+        self.resume_point = resume  # not `resume`: that is the machine's trigger
+        if resume is not None:
+            job_id = resume.job.job_id  # the same job, continued
         self.job_id = job_id or f"{plan.job.name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        self.options = dict(options or {})
+        # No operator at hand: a re-sync mismatch is refused rather than guessed at.
+        self.confirm = confirm or (lambda question: False)
         self.cancel = threading.Event()  # ends any wait on a device when the job must stop
-        self.cmd = Commander(bus, self.job_id, cancel=self.cancel)
+        # Drivers refuse stale sequence numbers: a resumed job continues after the last one sent.
+        seq_start = resume.last_seq + 1 if resume is not None else 1
+        self.cmd = Commander(bus, self.job_id, cancel=self.cancel, seq_start=seq_start)
         self.arm = ArmClient(self.cmd)
         self.vicon = ViconClient(self.cmd)
         self.gripper = GripperClient(self.cmd)
@@ -154,6 +166,42 @@ class Runtime(CycleModel):
         self.toolpath_applied: np.ndarray | None = None
         self.last_solve_ms = 0.0
         self._watch: LivenessWatch | None = None
+        if resume is not None:
+            self._restore(resume)
+
+    def _restore(self, point: ResumePoint) -> None:
+        """The job's state after its last completed cycle, from the log."""
+        recs = point.cycles
+        self.cycle = point.cycle
+        self.x = np.asarray(recs[-1].measured_mm, dtype=float)
+        self.x_prev = np.asarray(recs[-2].measured_mm, dtype=float) if len(recs) > 1 else None
+        if recs[-1].toolpath_mm is not None:
+            self.toolpath_applied = np.asarray(recs[-1].toolpath_mm, dtype=float)
+        for b in point.b_after.values():
+            if b.shape != self.twin.B.shape:
+                raise BadInput(str(point.log), f"B in the log is {b.shape}, the twin's is {self.twin.B.shape}")
+        # Replay the planner's history (the same B updates and solves in the same order): OSQP keeps
+        # state between solves, so this is what makes the next plan the one the job would have made.
+        base = self.twin
+        for j, rec in enumerate(recs[:-1]):
+            if j in point.b_after:
+                self.mpc.set_b(point.b_after[j])
+                self.twin = base.with_B(point.b_after[j])
+            self.mpc.solve(self.twin.lift(np.asarray(rec.measured_mm)), self.z_target, warm_start=False)
+        if point.cycle in point.b_after:
+            self.mpc.set_b(point.b_after[point.cycle])
+            self.twin = base.with_B(point.b_after[point.cycle])
+        if point.b is not None:
+            self.rls.B = point.b.copy()
+            if point.p is not None:
+                self.rls.P = point.p.copy()
+            self.rls.updates = point.rls_updates
+        for r in recs:
+            self.result.cycles.append(
+                CycleResult(r.cycle, np.asarray(r.measured_mm), None if r.predicted_mm is None else np.asarray(r.predicted_mm),
+                            None if r.toolpath_mm is None else np.asarray(r.toolpath_mm), r.max_error_mm, r.rls_updated,
+                            r.solve_ms)
+            )
 
     # --- events on the bus ------------------------------------------------------------
 
@@ -305,17 +353,22 @@ class Runtime(CycleModel):
                 plan_toml=self.plan.text,
                 cell_file=self.cell_file,
                 twin_hash=self.twin_hash,
-                twin_path=str(self.plan.twin_path),
+                twin_path=str(self.plan.twin_path.resolve()),
                 adapt=self.adapt,
+                options=self.options,
+                resumed_from=str(self.resume_point.log) if self.resume_point is not None else "",
             ),
         )
         self.start()  # type: ignore[attr-defined]
         self._preflight()
-        self.preflight_ok()  # type: ignore[attr-defined]
         self.progress(f"job {self.job_id}: preflight ok")
-        self._capture()
-        self._record_cycle(None)
-        self.captured_initial()  # type: ignore[attr-defined]
+        if self.resume_point is not None:
+            self._resync(self.resume_point)
+        else:
+            self.preflight_ok()  # type: ignore[attr-defined]
+            self._capture()
+            self._record_cycle(None)
+            self.captured_initial()  # type: ignore[attr-defined]
         while True:
             self._check()
             if self._finished():
@@ -337,6 +390,50 @@ class Runtime(CycleModel):
             self.captured()  # type: ignore[attr-defined]
             self._update()
             self.updated()  # type: ignore[attr-defined]
+
+    def _resync(self, point: ResumePoint) -> None:
+        """Before any motion of a resumed job: home, re-grip, release, re-capture, and check the strip
+        is where the log says it is (or where the interrupted toolpath must have put it)."""
+        self.progress(f"resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
+        self.rehome()  # type: ignore[attr-defined]
+        self.arm.home(timeout_s=self._timeout("home"))
+        self._check()
+        self.homed()  # type: ignore[attr-defined]
+        self.gripper.grip(END_BOTH, timeout_s=self._timeout("grip"))
+        self._check()
+        self.regripped()  # type: ignore[attr-defined]
+        self.gripper.release(END_FREE, timeout_s=self._timeout("release"))
+        self._check()
+        self.released()  # type: ignore[attr-defined]
+        last = self.x
+        assert last is not None
+        full = point.executed == "full" and point.interrupted_prediction is not None and point.interrupted_toolpath is not None
+        if full:
+            # The toolpath ran to the end: this capture is the measurement of the interrupted cycle.
+            self.cycle = point.interrupted_cycle
+            tp = point.interrupted_toolpath
+            self.pred = np.asarray(point.interrupted_prediction.predicted_mm, dtype=float)
+            self.u_applied = np.asarray(tp.coeffs if tp.coeffs is not None else chebyshev.fit(np.asarray(tp.z_mm)), dtype=float)
+            self.toolpath_applied = np.asarray(tp.z_mm, dtype=float)
+            expected, what = self.pred, "the twin's prediction for the interrupted toolpath"
+        else:
+            expected, what = last, f"the measurement of cycle {point.cycle}"
+        self._capture()
+        assert self.x is not None
+        off = float(np.max(np.abs(self.x - expected)))
+        limit = self.plan.motion.resync_limit_mm
+        self.progress(f"re-sync: the strip is {off:.2f} mm from {what} (limit {limit} mm)")
+        if off > limit and not self.confirm(
+            f"the strip is {off:.2f} mm from {what} (limit {limit} mm): continue the job anyway?"
+        ):
+            raise JobFault(f"resume: the strip is {off:.2f} mm from {what} (limit {limit} mm); not continuing")
+        if full:
+            self.captured()  # type: ignore[attr-defined]
+            self._update()
+            self.updated()  # type: ignore[attr-defined]
+        else:
+            # The strip as it is now is the state to plan from; the cycle count stays.
+            self.captured_initial()  # type: ignore[attr-defined]
 
     def _timeout(self, state: str) -> float:
         return self.plan.state_timeouts()[state]
@@ -393,7 +490,9 @@ class Runtime(CycleModel):
         z0 = self.twin.lift(self.x)
         prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
         try:
-            res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev)
+            # Cold: the plan then depends only on the state and B, never on solver history, so a
+            # replayed or resumed job makes the same decision (warm starting saves < 1 ms).
+            res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev, warm_start=False)
         except MpcError as e:
             raise JobFault(f"plan: {e}") from None
         u = res.first_coeffs_mm

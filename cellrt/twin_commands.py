@@ -18,7 +18,7 @@ def register(sub) -> None:
         "data",
         nargs="+",
         metavar="DATA",
-        help="training data: NPZ files with X (parts x (N+1) x 8 mm) and U (parts x N x 20 mm)",
+        help="training data: MCAP job logs, or NPZ files with X (parts x (N+1) x 8 mm) and U (parts x N x 20 mm)",
     )
     p.add_argument(
         "--out", required=True, metavar="TWIN", help="twin file to write (conventionally *.twin.npz)"
@@ -71,7 +71,10 @@ def train_main(args) -> int:
             str(out), "is a directory; --out names the twin file to write (e.g. plans/twins/default.twin.npz)"
         )
     data = dataset.load(args.data)
-    train.check_sizes(data, cfg)
+    try:
+        train.check_sizes(data, cfg)
+    except BadInput as e:  # it says "DATA": name the file(s) the parts came from instead
+        raise BadInput(" + ".join(args.data), e.problem) from None
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

@@ -187,8 +187,21 @@ class DriverNode:
         except Exception as e:
             log.warning("state publish failed: %s", e)
 
+    def _on_alive(self, node: str, alive: bool) -> None:
+        # Watchdog: the runtime that commands this node vanished (crashed, hung past its lease, or
+        # cut off by the network) while a motion runs. Nobody is left to stop it, so stop it here:
+        # a runtime's death is a doubt like any other (found by tests/faults/test_fault_runtime.py).
+        if node == topics.RUNTIME and not alive and self._busy:
+            log.error("the runtime vanished from the bus during %s: stopping", self._busy)
+            self._stopped.set()
+            try:
+                self.backend.stop()
+            except Exception as e:
+                log.error("stop after the runtime vanished failed: %s", e)
+
     def serve_forever(self, stop: threading.Event) -> None:
         self.bus.serve(self.bus.node, self.handle)
+        self.bus.watch_alive(self._on_alive)
         self.bus.declare_alive()
         log.info("%s driver ready on cell %s", self.bus.node, self.bus.cell_id)
         try:

@@ -24,6 +24,7 @@ class FakeCellConfig:
     coupon: int = 0
     speed: float = 0.0
     z_limits_mm: tuple[float, float] = (-60.0, 20.0)
+    state_file: Path | None = None  # the world persists the strip here (resume)
 
 
 def start(group: ProcessGroup, cfg: FakeCellConfig, timeout_s: float = 20.0) -> list[str]:
@@ -32,7 +33,7 @@ def start(group: ProcessGroup, cfg: FakeCellConfig, timeout_s: float = 20.0) -> 
     group.start(
         "plant",
         ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed", str(cfg.seed),
-         "--coupon", str(cfg.coupon)],
+         "--coupon", str(cfg.coupon), *(["--state-file", str(cfg.state_file)] if cfg.state_file else [])],
     )
     zlim = ["--z-min", str(cfg.z_limits_mm[0]), "--z-max", str(cfg.z_limits_mm[1])]
     group.start("arm", ["-m", "fakes.run", "arm", *common, *zlim])
@@ -60,6 +61,11 @@ def up(endpoint: str, cell_id: str, plan_path: str | None, seed: int, speed: flo
         plan = load(plan_path)
         params, cell_id = dict(plan.fake), plan.job.cell_id
         params.pop("speed", None)
+        # Check the plant parameters here, before anything starts: a bad [fake] table used to
+        # start the router and the drivers and then kill the plant process (exit 1, a traceback).
+        from fakes.plant import PlantParams
+
+        PlantParams.from_dict(params, f"{plan.path}: fake")
     with terminate_on_signals() as stop, ProcessGroup(log_dir) as group:
         start_router(group, endpoint)
         start(group, FakeCellConfig(endpoint, cell_id, params, seed, 0, speed, z_limits))

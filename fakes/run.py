@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+from pathlib import Path
 
 from cellrt import topics
 from cellrt.bus import Bus, BusConfig, terminate_on_signals
@@ -24,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--coupon", type=int, default=0)
     p.add_argument("--z-min", type=float, default=-60.0)
     p.add_argument("--z-max", type=float, default=20.0)
+    p.add_argument("--state-file", help="world: persist the strip here after every cycle, and resume from it")
     a = p.parse_args(argv)
     setup_logging()
     node = "plant" if a.node == "world" else a.node
@@ -34,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
 
         params = PlantParams.from_dict(json.loads(a.params), "[fake]")
         with terminate_on_signals() as stop, bus:
-            serve(bus, World(params, a.seed, a.coupon), stop)
+            state = Path(a.state_file) if a.state_file else None
+            serve(bus, World(params, a.seed, a.coupon, state), stop)
         return 0
     from fakes.backends import FakeArm, FakeGripper, FakeVicon
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,19 +35,42 @@ BEND_STIFFNESS_N_PER_MM = 0.8
 
 
 class World:
-    def __init__(self, params: PlantParams, seed: int, coupon: int = 0) -> None:
+    """The strip. With a `state_file` it persists like a real strip does: a world that is
+    restarted (after a crash of the job, for `cellrt resume`) picks up the strip where it was."""
+
+    def __init__(self, params: PlantParams, seed: int, coupon: int = 0, state_file: Path | None = None) -> None:
         self.params = params
         self.seed = seed
+        self.state_file = state_file
         self._lock = threading.Lock()
         self._new(coupon)
+        if state_file is not None and state_file.exists():
+            with np.load(state_file, allow_pickle=False) as d:
+                self.plant.load_state(dict(d))
+            log.info("strip restored from %s at cycle %d", state_file, self.plant.cycle)
 
     def _new(self, coupon: int) -> None:
         self.coupon = coupon
         self.plant = Plant(self.params, seed=self.seed, coupon=coupon)
-        # Measurement noise has its own stream so the number of captures never changes the strip.
-        self.rng = np.random.default_rng([self.seed, coupon, 0x51C0])
         self.reference_closed = False
         self.free_closed = False
+        self._captures: dict[int, int] = {}
+
+    def _rng(self) -> np.random.Generator:
+        """Measurement noise keyed by (cycle, capture within the cycle), never by history: the
+        strip does not care how often it was looked at, and a re-sync capture after a restart sees
+        exactly what the first capture of that cycle saw (deterministic resume of dry runs)."""
+        cycle = self.plant.cycle
+        n = self._captures.get(cycle, 0)
+        self._captures[cycle] = n + 1
+        return np.random.default_rng([self.seed, self.coupon, cycle, n, 0x51C0])
+
+    def _persist(self) -> None:
+        if self.state_file is None:
+            return
+        tmp = self.state_file.with_name(self.state_file.name + ".tmp.npz")
+        np.savez(tmp, **self.plant.state())
+        tmp.replace(self.state_file)
 
     def handle(self, cmd: m.Command) -> m.Reply:
         with self._lock:
@@ -62,6 +86,7 @@ class World:
                 raise ValueError("form needs a toolpath")
             z = np.asarray(cmd.toolpath.z_mm, dtype=float)
             self.plant.run_cycle(z)
+            self._persist()
             peak = float(np.max(np.abs(z)))
             return {"cycle": self.plant.cycle, "max_force_n": PINCH_FORCE_N + BEND_STIFFNESS_N_PER_MM * peak}
         if cmd.action == "frames":
@@ -69,8 +94,9 @@ class World:
             if not 1 <= k <= 1000:
                 raise ValueError(f"frames must be 1..1000, got {k}")
             out = []
+            rng = self._rng()
             for _ in range(k):
-                out.append([[label, [float(v) for v in xyz], occ] for label, xyz, occ in self.plant.markers(self.rng)])
+                out.append([[label, [float(v) for v in xyz], occ] for label, xyz, occ in self.plant.markers(rng)])
             return {"frames": out}
         if cmd.action == "hold":
             self.reference_closed = bool(cmd.args.get("reference", self.reference_closed))
@@ -78,6 +104,7 @@ class World:
             return {"reference_closed": self.reference_closed, "free_closed": self.free_closed}
         if cmd.action == "new_coupon":
             self._new(int(cmd.args.get("coupon", self.coupon + 1)))
+            self._persist()
             return {"coupon": self.coupon}
         if cmd.action == "state":
             return {"cycle": self.plant.cycle, "coupon": self.coupon, "deflection_mm": self.plant.deflection_mm().tolist()}

@@ -7,8 +7,8 @@
   gives the same hash); stored in the twin file as the training data's identity;
 - names: one label per part ("file.npz#3" or the file's own `names` array).
 
-`load(paths)` dispatches on the file suffix; an MCAP loader registers itself with
-`register_loader(".mcap", func)` and returns the same dataclass.
+`load(paths)` dispatches on the file suffix: `.npz`, and `.mcap` job logs (one part per log,
+through `cellrt.export.load_mcap`); `register_loader(suffix, func)` adds others.
 """
 
 from __future__ import annotations
@@ -99,6 +99,8 @@ def load_npz(path: Path) -> Dataset:
         raise BadInput(where, f"unreadable npz: {e}") from None
     except (zipfile.BadZipFile, OSError, EOFError) as e:
         raise BadInput(where, f"not an npz file ({e})") from None
+    except MemoryError:  # a tampered .npy header can declare any shape: was a traceback
+        raise BadInput(where, "unreadable npz: an array declares a size beyond memory") from None
     for name, a in (("X", X), ("U", U)):
         if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
             raise BadInput(where, f"{name} must be real numbers, got dtype {a.dtype}")
@@ -110,8 +112,14 @@ def load_npz(path: Path) -> Dataset:
     return Dataset(X, U, content_hash(X, U), names)
 
 
+def load_mcap(path: Path) -> Dataset:
+    from cellrt.export import load_mcap as from_log  # lazy: the log reader only when a log is given
+
+    return from_log(path)
+
+
 Loader = Callable[[Path], Dataset]
-LOADERS: dict[str, Loader] = {".npz": load_npz}
+LOADERS: dict[str, Loader] = {".npz": load_npz, ".mcap": load_mcap}
 
 
 def register_loader(suffix: str, loader: Loader) -> None:
@@ -126,14 +134,7 @@ def load_one(path: str | Path) -> Dataset:
     loader = LOADERS.get(suffix)
     if loader is None:
         known = ", ".join(sorted(LOADERS))
-        hint = (
-            " (MCAP logs are not supported yet: export them with `cellrt export LOG --npz FILE`)"
-            if suffix == ".mcap"
-            else ""
-        )
-        raise BadInput(
-            str(path), f"unsupported data file type {suffix or '(none)'!r}; supported: {known}{hint}"
-        )
+        raise BadInput(str(path), f"unsupported data file type {suffix or '(none)'!r}; supported: {known}")
     return loader(path)
 
 

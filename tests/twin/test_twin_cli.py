@@ -77,7 +77,7 @@ def test_other_bad_inputs(tmp_path, capsys) -> None:
     data = _npz(tmp_path / "d.npz", X, U)
     out = str(tmp_path / "t.twin.npz")
     (tmp_path / "run.mcap").write_bytes(b"\x89MCAP0\r\n")
-    assert "not supported yet" in _one_line_exit_2(
+    assert "no initial measurement" in _one_line_exit_2(
         ["train", str(tmp_path / "run.mcap"), "--out", out], capsys
     )
     assert (

@@ -1,0 +1,544 @@
+"""`cellrt audit`: read one job's log in one streaming pass, summarise it and judge its integrity.
+
+What is read: the runtime's low-rate channels (job metadata, state transitions, cycle
+records, measurements, predictions, plans, RLS updates, faults, job end, recorder
+stats) are JSON-decoded into their typed messages; every other channel (arm state,
+Vicon frames, Foxglove extras, ...) is only counted and its sequence numbers checked —
+its payload is never decoded, so a log of any size is read in bounded memory.
+
+Integrity (each failure is one line in `problems`):
+- the file: closed cleanly (`complete`) or cut off (`truncated`: read up to its last
+  complete chunk; the whole cycles are the ones whose CycleRecord reached the log);
+- states: the entered states form a path of the machine (`machine.check_sequence`), each
+  transition starts where the previous one ended, and every whole cycle passed every state
+  of `machine.CYCLE_STATES` in order (a pause before `home` is allowed);
+- toolpaths: every applied toolpath passes the runtime's own check against the plan's
+  envelope (`drivers.safety.toolpath_problem`);
+- sequence numbers: per channel, the MCAP sequence runs 0, 1, 2, ... without a gap, and the
+  runtime's command sequence numbers grow by one;
+- the recorder reported no dropped samples.
+
+Nothing from a log is executed: payloads are decoded into typed messages, the stored plan
+is parsed with tomllib (`cellrt.plan.loads`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from cellrt import messages as m
+from cellrt.errors import BadInput
+from cellrt.logread import MCAP_MAGIC, LogState, iter_log
+from cellrt.machine import CYCLE_STATES, TERMINAL, check_sequence
+
+# Decoded by type name; a Snapshot or Toolpath only on the runtime's own topic (the driver's
+# copies and the high-rate streams are never decoded).
+_DECODED: dict[str, type[m.Message]] = {
+    cls.__name__: cls
+    for cls in (
+        m.JobMetadata, m.StateTransition, m.CycleRecord, m.TwinPrediction, m.PlanResult,
+        m.RlsUpdate, m.Fault, m.JobEnd, m.RecorderStats, m.Snapshot, m.Toolpath,
+    )
+}
+_TOPIC_SUFFIX = {"Snapshot": "/runtime/measured", "Toolpath": "/arm/toolpath"}
+INITIAL_STATES = ("preflight", "capture")
+
+
+class _CommandSeq(msgspec.Struct):
+    """Only what the sequence check needs from a Command (its toolpath is not decoded)."""
+
+    seq: int
+    job_id: str = ""
+
+
+_command_seq = msgspec.json.Decoder(_CommandSeq)
+
+
+@dataclass
+class JobLog:
+    """What one streaming pass over a log keeps: the runtime's decisions, counts, and checks."""
+
+    path: Path
+    state: LogState
+    size_bytes: int = 0
+    job: m.JobMetadata | None = None
+    job_keys: frozenset[str] = frozenset()  # the keys present in the JobMetadata JSON
+    transitions: list[m.StateTransition] = field(default_factory=list)
+    cycles: dict[int, m.CycleRecord] = field(default_factory=dict)
+    measured: dict[int, list[float]] = field(default_factory=dict)
+    predictions: dict[int, m.TwinPrediction] = field(default_factory=dict)
+    plans: dict[int, m.PlanResult] = field(default_factory=dict)
+    rls: dict[int, m.RlsUpdate] = field(default_factory=dict)
+    toolpaths: dict[int, m.Toolpath] = field(default_factory=dict)
+    faults: list[m.Fault] = field(default_factory=list)
+    job_end: m.JobEnd | None = None
+    stats: m.RecorderStats | None = None
+    channel_counts: Counter[str] = field(default_factory=Counter)
+    seq_problems: list[str] = field(default_factory=list)
+    decode_problems: list[str] = field(default_factory=list)
+    first_ns: int | None = None
+    last_ns: int | None = None
+    empty: bool = False  # a file cut off inside the magic bytes: nothing readable at all
+    # Cycles known only from their `cycle-<k>` metadata record: the recorder writes that record while the
+    # chunk holding the cycle's last messages is still open, so a cut can keep the record but lose them.
+    record_only_cycles: list[int] = field(default_factory=list)
+
+    @property
+    def metadata(self) -> dict[str, dict[str, str]]:
+        return {name: data for name, data in self.state.metadata}
+
+    @property
+    def whole_cycles(self) -> list[int]:
+        """Forming cycles (1..) whose record reached the log."""
+        return sorted(k for k in self.cycles if k > 0)
+
+
+def _is_magic_prefix(path: Path) -> bool:
+    """A file cut off before its magic bytes were all written (a recorder killed at start-up)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError:
+        return False
+    return len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head) and (bool(head) or path.name.endswith(".part"))
+
+
+def read_log(path: str | Path) -> JobLog:
+    """One streaming pass; BadInput (exit 2) when the file is missing or not MCAP."""
+    p = Path(path)
+    st = LogState(path=p)
+    log = JobLog(path=p, state=st)
+    if p.is_file() and _is_magic_prefix(p):
+        st.truncated, st.truncation_reason, log.empty = True, "the file ends inside the MCAP magic bytes", True
+        log.size_bytes = p.stat().st_size
+        return log
+    next_seq: dict[tuple[str, str], int] = {}
+    last_cmd: int | None = None
+    for msg in iter_log(p, st):
+        chan = (msg.topic, msg.type_name)
+        log.channel_counts[msg.topic] += 1
+        want = next_seq.get(chan, 0)
+        if msg.sequence != want and len(log.seq_problems) < 50:
+            log.seq_problems.append(
+                f"{msg.topic}: sequence number {msg.sequence} where {want} was expected "
+                f"({'a gap of ' + str(msg.sequence - want) if msg.sequence > want else 'out of order'})"
+            )
+        next_seq[chan] = msg.sequence + 1
+        if log.first_ns is None or msg.log_time_ns < log.first_ns:
+            log.first_ns = msg.log_time_ns
+        if log.last_ns is None or msg.log_time_ns > log.last_ns:
+            log.last_ns = msg.log_time_ns
+        if msg.type_name == "Command":
+            last_cmd = _check_command(log, msg.data, last_cmd)
+            continue
+        cls = _DECODED.get(msg.type_name)
+        if cls is None:
+            continue
+        suffix = _TOPIC_SUFFIX.get(msg.type_name)
+        if suffix is not None and not msg.topic.endswith(suffix):
+            continue
+        try:
+            obj = m.decode(msg.data, cls, where=msg.topic)
+        except BadInput as e:
+            log.decode_problems.append(f"{msg.topic} #{msg.sequence}: {e.problem}")
+            continue
+        _keep(log, obj, msg.data)
+    log.size_bytes = p.stat().st_size
+    _fallback_cycle_records(log)
+    return log
+
+
+def _check_command(log: JobLog, data: bytes, last: int | None) -> int | None:
+    try:
+        seq = _command_seq.decode(data).seq
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        log.decode_problems.append("a Command without a readable sequence number")
+        return last
+    if last is not None and seq != last + 1 and len(log.seq_problems) < 50:
+        log.seq_problems.append(f"runtime commands: seq {seq} follows {last} (expected {last + 1})")
+    return seq
+
+
+def _keep(log: JobLog, obj: m.Message, raw: bytes) -> None:
+    if isinstance(obj, m.StateTransition):
+        log.transitions.append(obj)
+    elif isinstance(obj, m.CycleRecord):
+        if obj.cycle in log.cycles:
+            log.decode_problems.append(f"cycle {obj.cycle} has more than one CycleRecord")
+        log.cycles[obj.cycle] = obj
+    elif isinstance(obj, m.Snapshot):
+        log.measured[obj.cycle] = list(obj.deflection_mm)
+    elif isinstance(obj, m.TwinPrediction):
+        log.predictions[obj.cycle] = obj
+    elif isinstance(obj, m.PlanResult):
+        log.plans[obj.cycle] = obj
+    elif isinstance(obj, m.RlsUpdate):
+        log.rls[obj.cycle] = obj
+    elif isinstance(obj, m.Toolpath):
+        log.toolpaths[obj.cycle] = obj
+    elif isinstance(obj, m.Fault):
+        log.faults.append(obj)
+    elif isinstance(obj, m.JobEnd):
+        log.job_end = obj
+    elif isinstance(obj, m.RecorderStats):
+        log.stats = obj
+    elif isinstance(obj, m.JobMetadata):
+        if log.job is None:
+            log.job = obj
+            log.job_keys = frozenset(msgspec.json.decode(raw))
+        elif obj.job_id != log.job.job_id:
+            log.decode_problems.append(f"a second job {obj.job_id!r} in the log of {log.job.job_id!r}")
+
+
+def _fallback_cycle_records(log: JobLog) -> None:
+    """The `cycle-<k>` metadata records hold the same CycleRecord: use one whose message was lost."""
+    for name, data in log.state.metadata:
+        if not name.startswith("cycle-") or "record" not in data:
+            continue
+        try:
+            rec = m.decode(data["record"].encode(), m.CycleRecord, where=f"metadata {name}")
+        except BadInput as e:
+            log.decode_problems.append(f"metadata {name}: {e.problem}")
+            continue
+        if rec.cycle not in log.cycles:
+            log.cycles[rec.cycle] = rec
+            log.record_only_cycles.append(rec.cycle)
+
+
+# --- the plan stored in the log ------------------------------------------------------
+
+
+def stored_plan(log: JobLog) -> tuple[Any, str]:
+    """(the job's plan, '') or (None, why not); parsed with tomllib only."""
+    from cellrt import plan as planlib
+
+    if log.job is None:
+        return None, "no JobMetadata in the log"
+    if not log.job.plan_toml:
+        return None, "the job metadata holds no plan"
+    try:
+        return planlib.loads(log.job.plan_toml, where=f"{log.path}: stored plan"), ""
+    except BadInput as e:
+        return None, str(e)
+
+
+# --- checks ------------------------------------------------------------------------------
+
+
+def state_problems(log: JobLog) -> list[str]:
+    """Every way the recorded states break the machine's rules or skip a cycle's state."""
+    trs = log.transitions
+    if not trs:
+        return ["no state transitions in the log"] if log.job is not None and not log.state.truncated else []
+    problems: list[str] = []
+    if trs[0].source != "idle":
+        problems.append(f"the first transition starts in {trs[0].source!r}, not 'idle'")
+    for prev, t in zip(trs, trs[1:], strict=False):
+        if t.source != prev.dest:
+            problems.append(f"cycle {t.cycle}: {t.source} -> {t.dest} follows {prev.source} -> {prev.dest} "
+                            f"(the machine was in {prev.dest!r})")
+    ok, why = check_sequence([trs[0].source] + [t.dest for t in trs])
+    if not ok:
+        problems.append(why)
+    dests = [t.dest for t in trs]
+    prefix, segments = _segments(dests)
+    if prefix[: len(INITIAL_STATES)] != list(INITIAL_STATES) and (log.cycles or segments):
+        problems.append(f"the initial capture did not run as {' -> '.join(INITIAL_STATES)} (got {' -> '.join(prefix) or 'nothing'})")
+    for k in log.whole_cycles:
+        seg = segments[k - 1] if k - 1 < len(segments) else []
+        got = [s for s in seg if s != "paused"]
+        if log.state.truncated and k >= len(segments) and got == list(CYCLE_STATES[: len(got)]):
+            continue  # the cycle's last transitions went with the lost end of the file; its record survived
+        if got != list(CYCLE_STATES):
+            missing = [s for s in CYCLE_STATES if s not in got]
+            detail = f"missing {', '.join(missing)}" if missing else f"order {' -> '.join(got)}"
+            problems.append(f"cycle {k} did not pass every state in order ({detail})")
+    if log.state.complete and log.job_end is not None and dests[-1] not in TERMINAL:
+        problems.append(f"the job ended but the machine's last state is {dests[-1]!r}")
+    return problems
+
+
+def _segments(dests: list[str]) -> tuple[list[str], list[list[str]]]:
+    """Split the entered states at every entry of `plan`: [initial states], [cycle 1's], [cycle 2's], ..."""
+    if "plan" not in dests:
+        return dests, []
+    i = dests.index("plan")
+    segments: list[list[str]] = []
+    for s in dests[i:]:
+        if s == "plan":
+            segments.append([])
+        segments[-1].append(s)
+    return dests[:i], segments
+
+
+def envelope_problems(log: JobLog, plan: Any) -> list[str]:
+    """Every applied toolpath against the plan's envelope, with the runtime's own check."""
+    from cellrt.twin import chebyshev
+    from drivers.safety import toolpath_problem
+
+    paths: dict[int, m.Toolpath] = dict(log.toolpaths)
+    for k, rec in log.cycles.items():
+        if rec.toolpath_mm is not None and k not in paths:
+            paths[k] = m.Toolpath(cycle=k, y_mm=chebyshev.y_grid().tolist(), z_mm=rec.toolpath_mm)
+    if not paths:
+        return []
+    if plan is None:
+        return [f"{len(paths)} toolpaths could not be checked: the plan's envelope is unknown"]
+    lo, hi = plan.envelope.z_min_mm, plan.envelope.z_max_mm
+    problems = []
+    for k in sorted(paths):
+        why = toolpath_problem(paths[k], lo, hi)
+        if why:
+            problems.append(f"cycle {k}: {why}")
+    for k, rec in log.cycles.items():  # the record and the streamed path must be the same path
+        tp = log.toolpaths.get(k)
+        if tp is not None and rec.toolpath_mm is not None:
+            d = max(abs(a - b) for a, b in zip(tp.z_mm, rec.toolpath_mm, strict=True))
+            if d > 1e-9:
+                problems.append(f"cycle {k}: the streamed toolpath and the cycle record differ by {d:.3g} mm")
+    return problems
+
+
+def recorder_counts(log: JobLog) -> dict[str, Any] | None:
+    end = log.metadata.get("recorder_end")
+    if end is not None:
+        try:
+            return {"received": int(end["received"]), "written": int(end["written"]),
+                    "dropped": int(end["dropped"]), "source": "recorder_end"}
+        except (KeyError, ValueError):
+            pass
+    if log.stats is not None:
+        s = log.stats
+        return {"received": s.received, "written": s.written, "dropped": s.dropped, "source": "last RecorderStats"}
+    return None
+
+
+# --- the summary -------------------------------------------------------------------------
+
+
+def _max_abs_diff(a: list[float] | None, b: list[float] | None) -> float | None:
+    if a is None or b is None:
+        return None
+    return max(abs(x - y) for x, y in zip(a, b, strict=True))
+
+
+def _cycle_row(log: JobLog, rec: m.CycleRecord) -> dict[str, Any]:
+    k = rec.cycle
+    rls = log.rls.get(k)
+    plan = log.plans.get(k)
+    return {
+        "index": k,
+        "toolpath_mm": rec.toolpath_mm,
+        "measured_mm": rec.measured_mm,
+        "predicted_mm": rec.predicted_mm,
+        "max_error_mm": rec.max_error_mm,  # max |measured - target|
+        "prediction_error_mm": _max_abs_diff(rec.measured_mm, rec.predicted_mm),
+        "rls_updated": rec.rls_updated,
+        "rls_trigger": rls.trigger if rls else None,
+        "solve_ms": rec.solve_ms,
+        "solve_status": plan.status if plan else None,
+        "solve_iterations": plan.iterations if plan else None,
+    }
+
+
+def state_times_s(log: JobLog) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for t in log.transitions:
+        out[t.source] = out.get(t.source, 0.0) + t.elapsed_ms / 1e3
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def _truncation(log: JobLog) -> dict[str, Any] | None:
+    if not log.state.truncated:
+        return None
+    whole = log.whole_cycles
+    last_state = log.transitions[-1].dest if log.transitions else None
+    if log.job_end is not None:
+        lost = "only the file's end (summary and index) was lost: the job's end is in the log"
+    elif log.job is None:
+        lost = f"the job: no job metadata is readable ({log.state.messages} messages read)"
+    elif last_state in TERMINAL:
+        lost = f"the job's end record (the machine had reached {last_state!r})"
+    else:
+        k = (whole[-1] + 1) if whole else (1 if 0 in log.cycles else 0)
+        what = "the initial capture" if k == 0 else f"cycle {k}"
+        lost = f"{what}: cut off in state {last_state!r}" if last_state else f"{what}: cut off before any state"
+        if k in log.plans:
+            lost += " (its toolpath had been planned and is in the log)"
+    if log.record_only_cycles:
+        lost += (f"; cycle {', '.join(map(str, sorted(log.record_only_cycles)))} finished (its cycle record survives "
+                 "as metadata) but its last messages were lost")
+    return {
+        "reason": log.state.truncation_reason,
+        "whole_cycles": whole,
+        "initial_capture": 0 in log.cycles,
+        "record_only_cycles": sorted(log.record_only_cycles),
+        "lost": lost,
+        "readable_until_ns": log.last_ns,
+        "messages_read": log.state.messages,
+    }
+
+
+def summarise(log: JobLog) -> dict[str, Any]:
+    """The audit as one JSON-ready dict (the `--json` contract: see DESIGN.md)."""
+    plan, plan_problem = stored_plan(log)
+    states = state_problems(log)
+    envelope = envelope_problems(log, plan)
+    recorder = recorder_counts(log)
+    problems = [*states, *envelope, *log.seq_problems, *log.decode_problems]
+    if recorder and recorder["dropped"]:
+        problems.append(f"the recorder dropped {recorder['dropped']} of {recorder['received']} samples")
+    if plan_problem and log.job is not None:
+        problems.append(f"plan: {plan_problem}")
+    if log.state.complete and not log.state.truncated and log.job is not None and log.job_end is None:
+        problems.append("the file was closed but the job's end is not in it (the recorder stopped first)")
+    forming = [log.cycles[k] for k in log.whole_cycles]
+    initial = log.cycles.get(0)
+    final = log.job_end.final_max_error_mm if log.job_end and log.job_end.final_max_error_mm is not None else (
+        forming[-1].max_error_mm if forming else (initial.max_error_mm if initial else None))
+    job = log.job
+    return {
+        "file": str(log.path),
+        "size_bytes": log.size_bytes,
+        "job": None if job is None else {
+            "job_id": job.job_id, "name": job.name, "cell_id": job.cell_id,
+            "software_version": job.software_version, "twin_hash": job.twin_hash, "twin_path": job.twin_path,
+            "resumed_from": job.resumed_from,
+            "adapt": getattr(job, "adapt", None) if "adapt" in log.job_keys else None,
+        },
+        "plan": _plan_dict(plan),
+        "complete": bool(log.state.complete and not log.state.truncated and log.job_end is not None),
+        "truncated": bool(log.state.truncated),
+        "truncation": _truncation(log),
+        "outcome": log.job_end.outcome if log.job_end else None,
+        "faults": [{"node": f.node, "state": f.state, "cause": f.cause, "detail": f.detail,
+                    "severity": f.severity, "stamp_ns": f.stamp_ns} for f in log.faults],
+        "state_sequence_valid": not states,
+        "state_problems": states,
+        "envelope_ok": not envelope,
+        "envelope_problems": envelope,
+        "sequence_gaps": log.seq_problems,
+        "integrity_ok": not problems,
+        "problems": problems,
+        "initial": None if initial is None else {"measured_mm": initial.measured_mm, "max_error_mm": initial.max_error_mm},
+        "cycles": [_cycle_row(log, rec) for rec in forming],
+        "final_max_error_mm": final,
+        "rls_updates": [_rls_row(u) for _, u in sorted(log.rls.items())],
+        "state_times_s": state_times_s(log),
+        "recorder": recorder,
+        "messages": log.state.messages,
+        "channels": dict(sorted(log.channel_counts.items())),
+        "attachments": [{"name": n, "media_type": t, "bytes": s} for n, t, s in log.state.attachments],
+    }
+
+
+def _plan_dict(plan: Any) -> dict[str, Any] | None:
+    if plan is None:
+        return None
+    return {
+        "name": plan.job.name, "kind": plan.job.kind, "max_cycles": plan.job.max_cycles,
+        "tolerance_mm": plan.job.tolerance_mm, "target_mm": plan.target.deflection_mm,
+        "envelope_mm": [plan.envelope.z_min_mm, plan.envelope.z_max_mm],
+        "adaptation_enabled": plan.adaptation.enabled,
+    }
+
+
+def _rls_row(u: m.RlsUpdate) -> dict[str, Any]:
+    flat = [abs(v) for row in u.delta_b for v in row]
+    return {
+        "cycle": u.cycle, "trigger": u.trigger, "max_error_mm": u.max_error_mm,
+        "max_change_mm": u.max_change_mm, "p_trace": u.p_trace,
+        "delta_b_max_abs": max(flat) if flat else 0.0,
+        "delta_b_norm": math.sqrt(sum(v * v for v in flat)),
+    }
+
+
+def audit(path: str | Path) -> tuple[dict[str, Any], JobLog]:
+    log = read_log(path)
+    return summarise(log), log
+
+
+# --- the readable summary ------------------------------------------------------------------
+
+
+def _fmt(v: float | None, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def verdict(s: dict[str, Any]) -> str:
+    """One line: is the log whole, and did the job keep the rules."""
+    if s["truncated"]:
+        t = s["truncation"] or {}
+        whole = t.get("whole_cycles") or []
+        head = f"TRUNCATED ({len(whole)} whole cycle{'s' if len(whole) != 1 else ''}; lost: {t.get('lost', '?')})"
+    elif s["complete"]:
+        head = "COMPLETE"
+    else:
+        head = "INCOMPLETE (closed, but the job's end is missing)"
+    return f"{head}; integrity {'OK' if s['integrity_ok'] else 'FAILED'}"
+
+
+def format_text(s: dict[str, Any]) -> str:
+    lines: list[str] = []
+    add = lines.append
+    job, plan = s["job"], s["plan"]
+    add(f"log       {s['file']}  ({s['size_bytes'] / 1e3:.1f} kB, {s['messages']} messages, {len(s['channels'])} channels)")
+    if job:
+        add(f"job       {job['job_id']}  (cell {job['cell_id']}, cellrt {job['software_version']})")
+        adapt = "" if job["adapt"] is None else f", adaptation {'on' if job['adapt'] else 'off'}"
+        add(f"twin      sha256 {job['twin_hash'] or '(not recorded)'}  {job['twin_path']}{adapt}")
+    else:
+        add("job       (no job metadata in the log)")
+    if plan:
+        add(f"plan      {plan['name']} ({plan['kind']}): up to {plan['max_cycles']} cycles, tolerance "
+            f"{plan['tolerance_mm']} mm, envelope [{plan['envelope_mm'][0]}, {plan['envelope_mm'][1]}] mm")
+    out = s["outcome"] or "(no end record)"
+    add(f"outcome   {out}; {len(s['cycles'])} cycles; final max |x - r| {_fmt(s['final_max_error_mm'])} mm")
+    add("")
+    add(f"{'cycle':>5}  {'max|x-r| mm':>11}  {'max|x-pred| mm':>14}  {'RLS update':<17} {'solve ms':>8}")
+    if s["initial"]:
+        add(f"{0:>5}  {s['initial']['max_error_mm']:>11.2f}  {'-':>14}  {'-':<17} {'-':>8}")
+    for c in s["cycles"]:
+        rls = (c["rls_trigger"] or "yes") if c["rls_updated"] else ""
+        add(f"{c['index']:>5}  {c['max_error_mm']:>11.2f}  {_fmt(c['prediction_error_mm']):>14}  {rls:<17} {c['solve_ms']:>8.2f}")
+    add("")
+    ups = s["rls_updates"]
+    add(f"RLS       {len(ups)} update{'s' if len(ups) != 1 else ''}" + "".join(
+        f"\n            cycle {u['cycle']}: {u['trigger']} (prediction off {u['max_error_mm']:.2f} mm), "
+        f"|dB| {u['delta_b_norm']:.3g}, max |dB| {u['delta_b_max_abs']:.3g}, tr P {u['p_trace']:.3g}" for u in ups))
+    if s["faults"]:
+        add(f"faults    {len(s['faults'])}" + "".join(
+            f"\n            {f['severity']} from {f['node']} in {f['state'] or '?'}: {f['cause']}"
+            + (f" ({f['detail']})" if f["detail"] else "") for f in s["faults"]))
+    else:
+        add("faults    none")
+    times = ", ".join(f"{k} {v:.2f} s" for k, v in s["state_times_s"].items() if v >= 0.005)
+    add(f"states    {times or '-'}")
+    r = s["recorder"]
+    add("recorder  " + ("(no counts in the log)" if r is None else
+                         f"received {r['received']}, written {r['written']}, dropped {r['dropped']} ({r['source']})"))
+    add("")
+    add(f"verdict   {verdict(s)}")
+    checks = [
+        ("file", "closed cleanly" if s["complete"] else ("cut off: " + (s["truncation"] or {}).get("reason", "")
+                                                       if s["truncated"] else "closed, job end missing")),
+        ("states", ("; ".join(s["state_problems"]) if not s["state_sequence_valid"] else
+                    f"each of the {len(s['cycles'])} whole cycles passed " + " -> ".join(CYCLE_STATES) if s["cycles"]
+                    else "the recorded transitions follow the machine (no whole cycle to check)")),
+        ("envelope", "; ".join(s["envelope_problems"]) if not s["envelope_ok"] else
+         "every applied toolpath inside the envelope" if s["cycles"] else "no toolpath was applied"),
+        ("sequence", f"no gaps on {len(s['channels'])} channels" if not s["sequence_gaps"]
+         else "; ".join(s["sequence_gaps"][:5])),
+    ]
+    for name, text in checks:
+        add(f"  {name:<9} {text}")
+    others = [p for p in s["problems"] if p not in s["state_problems"] + s["envelope_problems"] + s["sequence_gaps"]]
+    for p in others:
+        add(f"  problem   {p}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,429 @@
+"""Logs out to other tools: a training set (`cellrt export`, `cellrt train LOG.mcap`), Foxglove
+channels (in the log and live), and the live Foxglove bridge (`cellrt live`).
+
+Training set: one part per log (job). X (parts, N+1, 8) mm is the measured shape before
+cycle 1 and after each of N cycles; U (parts, N, 20) mm the toolpath applied in each cycle,
+both from the runtime's cycle records (only whole cycles: a cut-off log gives the cycles
+that finished). Logs with different cycle counts (a job that reached its tolerance early,
+or was cut off): every part is truncated to the common (smallest) count, and what was cut
+is said on stderr; `--strict` refuses instead. `cellrt train a.mcap b.mcap` loads each log
+as its own part and, like any `cellrt train` input, refuses parts of different lengths.
+
+Foxglove: besides one channel per bus key with the message's own jsonschema (what the
+recorder writes), state transitions, faults, RLS updates and job ends also go on
+`cell/<id>/foxglove/log` as `foxglove.Log`, and the measured strip (markers, edges and
+midline in the coupon frame, metres) on `cell/<id>/foxglove/strip` as `foxglove.SceneUpdate`,
+so the strip can be watched in 3D. The same mapping feeds the recorder and `cellrt live`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cellrt import messages as m
+from cellrt import topics
+from cellrt.errors import BadInput, CellrtError
+
+if TYPE_CHECKING:
+    import argparse
+
+    from cellrt.twin.dataset import Dataset
+
+# --- the training set ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Part:
+    name: str
+    X: list[list[float]]  # (N+1, 8)
+    U: list[list[float]]  # (N, 20)
+
+
+def part_from_log(path: str | Path) -> Part:
+    """One job's whole cycles; BadInput when the log has no complete forming cycle."""
+    from cellrt.audit import read_log
+
+    log = read_log(path)
+    where = str(log.path)
+    if 0 not in log.cycles:
+        raise BadInput(where, "no initial measurement (cycle 0) in the log: not a training part")
+    X = [list(log.cycles[0].measured_mm)]
+    U: list[list[float]] = []
+    k = 1
+    while k in log.cycles:
+        rec = log.cycles[k]
+        if rec.toolpath_mm is None:
+            raise BadInput(where, f"cycle {k}'s record holds no toolpath")
+        X.append(list(rec.measured_mm))
+        U.append(list(rec.toolpath_mm))
+        k += 1
+    later = [c for c in log.cycles if c > k]
+    if later:
+        raise BadInput(where, f"cycle {k} is missing but cycles {later} are in the log")
+    if not U:
+        raise BadInput(where, "no completed forming cycle in the log")
+    job = log.job.job_id if log.job else "?"
+    return Part(f"{log.path.name}#{job}", X, U)
+
+
+def dataset_from_logs(
+    paths: Sequence[str | Path], strict: bool = False, note: Callable[[str], None] | None = None
+) -> Dataset:
+    """The parts of several logs as one Dataset (the policy for unequal cycle counts: module doc)."""
+    import numpy as np
+
+    from cellrt.twin.dataset import Dataset, content_hash, validate
+
+    if not paths:
+        raise BadInput("LOG", "no logs given")
+    parts = [part_from_log(p) for p in paths]
+    n = min(len(p.U) for p in parts)
+    longer = [(str(path), len(p.U)) for path, p in zip(paths, parts, strict=True) if len(p.U) > n]
+    if longer:
+        shortest = next(str(path) for path, p in zip(paths, parts, strict=True) if len(p.U) == n)
+        if strict:
+            path, got = longer[0]
+            raise BadInput(path, f"has {got} cycles but {shortest} has {n} (--strict: all parts must have the same count)")
+        if note is not None:
+            note(f"parts truncated to the common {n} cycles ({shortest} has {n}): "
+                 + ", ".join(f"{p} ({c} -> {n})" for p, c in longer))
+    X = np.array([p.X[: n + 1] for p in parts], dtype=float)
+    U = np.array([p.U[:n] for p in parts], dtype=float)
+    validate(X, U, ", ".join(str(p) for p in paths))
+    return Dataset(X, U, content_hash(X, U), tuple(p.name for p in parts))
+
+
+def load_mcap(path: Path) -> Dataset:
+    """The `.mcap` loader of cellrt.twin.dataset: one log, one part."""
+    return dataset_from_logs([path])
+
+
+def write_npz(path: str | Path, data: Dataset) -> None:
+    from cellrt.twin.dataset import save_npz
+
+    try:
+        save_npz(path, data)
+    except OSError as e:
+        raise BadInput(str(path), f"cannot write ({e.strerror or e})") from None
+
+
+def write_csv(path: str | Path, data: Dataset) -> None:
+    """One row per part and cycle: x1..x8 after the cycle, z1..z20 of its toolpath (empty for cycle 0)."""
+    import csv
+
+    head = ["part", "name", "cycle", *(f"x{i}_mm" for i in range(1, 9)), *(f"z{i}_mm" for i in range(1, 21))]
+    try:
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(head)
+            for i, name in enumerate(data.names):
+                for k in range(data.X.shape[1]):
+                    u = [repr(float(v)) for v in data.U[i, k - 1]] if k > 0 else [""] * data.U.shape[2]
+                    w.writerow([i, name, k, *(repr(float(v)) for v in data.X[i, k]), *u])
+    except OSError as e:
+        raise BadInput(str(path), f"cannot write ({e.strerror or e})") from None
+
+
+# --- Foxglove schemas and the mapping -----------------------------------------------------
+# Only the parts of Foxglove's well-known schemas that we fill in (field names as published).
+
+
+def _obj(props: dict[str, Any], title: str | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "object", "properties": props, "required": list(props)}
+    if title:
+        out["title"] = title
+    return out
+
+
+_NUM = {"type": "number"}
+_TIME = _obj({"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}, "time")
+_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, "foxglove.Vector3")
+_POINT3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, "foxglove.Point3")
+_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, "foxglove.Quaternion")
+_POSE = _obj({"position": _VEC3, "orientation": _QUAT}, "foxglove.Pose")
+_COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}, "foxglove.Color")
+_SPHERE = _obj({"pose": _POSE, "size": _VEC3, "color": _COLOR}, "foxglove.SpherePrimitive")
+_LINE = _obj({
+    "type": {"title": "foxglove.LineType", "oneOf": [{"title": t, "const": i} for i, t in enumerate(("LINE_STRIP", "LINE_LOOP", "LINE_LIST"))]},
+    "pose": _POSE, "thickness": _NUM, "scale_invariant": {"type": "boolean"},
+    "points": {"type": "array", "items": _POINT3}, "color": _COLOR,
+    "colors": {"type": "array", "items": _COLOR}, "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+}, "foxglove.LinePrimitive")
+_TEXT = _obj({"pose": _POSE, "billboard": {"type": "boolean"}, "font_size": _NUM, "scale_invariant": {"type": "boolean"},
+              "color": _COLOR, "text": {"type": "string"}}, "foxglove.TextPrimitive")
+_ENTITY = {
+    "title": "foxglove.SceneEntity", "type": "object",
+    "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
+        "lifetime": _obj({"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}, "duration"),
+        "frame_locked": {"type": "boolean"},
+        "metadata": {"type": "array", "items": _obj({"key": {"type": "string"}, "value": {"type": "string"}}, "foxglove.KeyValuePair")},
+        "spheres": {"type": "array", "items": _SPHERE}, "lines": {"type": "array", "items": _LINE},
+        "texts": {"type": "array", "items": _TEXT},
+    },
+    "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata"],
+}
+LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log", "description": "A log message", "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "level": {"title": "foxglove.LogLevel", "oneOf": [{"title": t, "const": i} for i, t in
+                                                          enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+}
+SCENE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.SceneUpdate", "description": "An update to the entities displayed in a 3D scene", "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": _obj({"timestamp": _TIME, "type": {"oneOf": [{"const": 0}, {"const": 1}]},
+                                                      "id": {"type": "string"}}, "foxglove.SceneEntityDeletion")},
+        "entities": {"type": "array", "items": _ENTITY},
+    },
+    "required": ["deletions", "entities"],
+}
+FOXGLOVE_SCHEMAS: dict[str, dict[str, Any]] = {"foxglove.Log": LOG_SCHEMA, "foxglove.SceneUpdate": SCENE_SCHEMA}
+INFO, WARNING, ERROR = 2, 3, 4
+FRAME = "coupon"  # the scene's frame: the coupon frame of cellrt.geometry, in metres
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One channel as the log and the live bridge declare it."""
+
+    topic: str
+    schema_name: str
+    schema: bytes  # jsonschema
+    message_encoding: str = "json"
+
+
+def channel_spec(key: str, type_name: str) -> ChannelSpec:
+    """A bus key's channel: what `recorder.McapSink` writes for it (name cellrt.<Type>, its jsonschema)."""
+    if type_name in FOXGLOVE_SCHEMAS:
+        return ChannelSpec(key, type_name, json.dumps(FOXGLOVE_SCHEMAS[type_name]).encode())
+    cls = m.MESSAGE_TYPES.get(type_name)
+    if cls is None:
+        generic = {"type": "object", "title": "unknown", "description": "a payload of unknown type"}
+        return ChannelSpec(key, "cellrt.Unknown", json.dumps(generic).encode())
+    return ChannelSpec(key, f"cellrt.{cls.__name__}", json.dumps(m.json_schema(cls)).encode())
+
+
+@dataclass(frozen=True)
+class FoxgloveMessage:
+    topic: str
+    schema_name: str  # a key of FOXGLOVE_SCHEMAS
+    data: bytes
+
+
+def _time(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _log(cell: str, ns: int, level: int, node: str, text: str) -> FoxgloveMessage:
+    msg = {"timestamp": _time(ns), "level": level, "message": text, "name": node, "file": "", "line": 0}
+    return FoxgloveMessage(f"cell/{cell}/foxglove/log", "foxglove.Log", json.dumps(msg).encode())
+
+
+_IDENTITY = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
+def _rgba(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _line(points_mm: Any, color: dict[str, float], thickness: float) -> dict[str, Any]:
+    pts = [{"x": float(p[0]) / 1e3, "y": float(p[1]) / 1e3, "z": float(p[2]) / 1e3} for p in points_mm]
+    return {"type": 0, "pose": _IDENTITY, "thickness": thickness, "scale_invariant": False, "points": pts,
+            "color": color, "colors": [], "indices": []}
+
+
+def _spheres(points_mm: Any, color: dict[str, float], size_m: float) -> list[dict[str, Any]]:
+    return [{"pose": {"position": {"x": float(p[0]) / 1e3, "y": float(p[1]) / 1e3, "z": float(p[2]) / 1e3},
+                      "orientation": _IDENTITY["orientation"]},
+             "size": {"x": size_m, "y": size_m, "z": size_m}, "color": color} for p in points_mm]
+
+
+def strip_entities(markers: Sequence[m.Marker], ns: int, entity_id: str, label: str,
+                   deflection_mm: Sequence[float] | None = None) -> list[dict[str, Any]]:
+    """The strip in the coupon frame: markers (spheres), both edges and the midline (lines).
+
+    [] when the markers make no coupon frame (occluded reference markers)."""
+    import numpy as np
+
+    from cellrt import geometry
+
+    try:
+        mid = geometry.midline(markers)
+    except BadInput:
+        return []
+    seen = geometry.visible_markers(markers)
+    marker_pts = geometry.to_coupon(mid.world_from_coupon, np.stack(list(seen.values()))) if seen else []
+    midline = mid.points_mm.copy()
+    if deflection_mm is not None:
+        midline[:, 2] = np.asarray(deflection_mm, dtype=float)
+    lines = [_line(midline, _rgba(1.0, 0.45, 0.0), 0.004)]
+    for edge in (mid.left_mm, mid.right_mm):
+        ok = edge[np.isfinite(edge[:, 0])]
+        if len(ok) >= 2:
+            lines.append(_line(ok, _rgba(0.6, 0.6, 0.65), 0.002))
+    tip = midline[-1]
+    texts = [{"pose": {"position": {"x": float(tip[0]) / 1e3, "y": float(tip[1]) / 1e3 + 0.02, "z": float(tip[2]) / 1e3},
+                       "orientation": _IDENTITY["orientation"]},
+              "billboard": True, "font_size": 14.0, "scale_invariant": True, "color": _rgba(1, 1, 1), "text": label}]
+    return [{
+        "timestamp": _time(ns), "frame_id": FRAME, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False, "metadata": [{"key": "source", "value": label}],
+        "spheres": _spheres(marker_pts, _rgba(0.2, 0.6, 1.0), 0.008), "lines": lines, "texts": texts,
+    }]
+
+
+class FoxgloveMapper:
+    """Bus samples -> the extra Foxglove messages. Live marker frames are thinned to `scene_period_s`
+    (decided before decoding, so a fast Vicon stream costs nothing between scenes)."""
+
+    def __init__(self, scene_period_s: float = 0.1) -> None:
+        self.scene_period_ns = int(scene_period_s * 1e9)
+        self._next_scene_ns = 0
+
+    def map(self, key: str, type_name: str, payload: bytes, recv_ns: int) -> list[FoxgloveMessage]:
+        parts = key.split("/")
+        if len(parts) != 4 or parts[0] != topics.ROOT:
+            return []
+        cell = parts[1]
+        if type_name == "MarkerFrame":
+            if recv_ns < self._next_scene_ns:
+                return []
+            self._next_scene_ns = recv_ns + self.scene_period_ns
+        elif type_name not in ("StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot"):
+            return []
+        if type_name == "Snapshot" and not key.endswith("/runtime/measured"):
+            return []
+        cls = m.MESSAGE_TYPES[type_name]
+        try:
+            msg = m.decode(payload, cls, where=key)
+        except BadInput:
+            return []
+        return _messages_for(cell, msg)
+
+
+def _messages_for(cell: str, msg: m.Message) -> list[FoxgloveMessage]:
+    ns = msg.stamp_ns
+    if isinstance(msg, m.StateTransition):
+        level = ERROR if msg.dest == "fault" else WARNING if msg.dest in ("paused", "aborted") else INFO
+        return [_log(cell, ns, level, topics.RUNTIME, f"cycle {msg.cycle}: {msg.source} -> {msg.dest} "
+                     f"({msg.trigger}, {msg.elapsed_ms:.1f} ms in {msg.source})")]
+    if isinstance(msg, m.Fault):
+        text = f"{msg.severity} in {msg.state or '?'}: {msg.cause}" + (f" ({msg.detail})" if msg.detail else "")
+        return [_log(cell, ns, ERROR if msg.severity == "fault" else WARNING, msg.node, text)]
+    if isinstance(msg, m.RlsUpdate):
+        return [_log(cell, ns, INFO, topics.RUNTIME, f"cycle {msg.cycle}: RLS update of B ({msg.trigger}, "
+                     f"prediction off {msg.max_error_mm:.2f} mm)")]
+    if isinstance(msg, m.JobEnd):
+        fin = "" if msg.final_max_error_mm is None else f", final max error {msg.final_max_error_mm:.2f} mm"
+        return [_log(cell, ns, INFO if msg.outcome == "done" else ERROR, topics.RUNTIME,
+                     f"job {msg.job_id} {msg.outcome} after {msg.cycles} cycles{fin}" + (f": {msg.detail}" if msg.detail else ""))]
+    if isinstance(msg, m.Snapshot):
+        ents = strip_entities(msg.markers, ns, "strip", f"cycle {msg.cycle}", msg.deflection_mm)
+        ents += strip_entities(msg.markers, ns, f"cycle-{msg.cycle}", f"cycle {msg.cycle}", msg.deflection_mm)
+        return [_scene(cell, ents)] if ents else []
+    if isinstance(msg, m.MarkerFrame):
+        ents = strip_entities(msg.markers, ns, "strip", f"frame {msg.frame_number}")
+        return [_scene(cell, ents)] if ents else []
+    return []
+
+
+def _scene(cell: str, entities: list[dict[str, Any]]) -> FoxgloveMessage:
+    return FoxgloveMessage(f"cell/{cell}/foxglove/strip", "foxglove.SceneUpdate",
+                           json.dumps({"deletions": [], "entities": entities}).encode())
+
+
+# --- the twin file, attached to the log ------------------------------------------------------
+
+TWIN_ATTACHMENT = "twin.npz"
+TWIN_ATTACH_MAX_BYTES = 5 * 1024 * 1024
+
+
+def attach_twin(sink: Any, job_payload: bytes) -> bool:
+    """Attach the job's twin file (JobMetadata.twin_path) to the log if it exists and is < 5 MB."""
+    import logging
+
+    job = m.decode(job_payload, m.JobMetadata, where="JobMetadata")
+    path = Path(job.twin_path) if job.twin_path else None
+    if path is None or not path.is_file():
+        logging.getLogger("cellrt.recorder").info("twin file %r not found here: not attached", job.twin_path)
+        return False
+    size = path.stat().st_size
+    if size >= TWIN_ATTACH_MAX_BYTES:
+        logging.getLogger("cellrt.recorder").info("twin file %s is %d bytes: not attached", path, size)
+        return False
+    data = path.read_bytes()
+    # The writer puts an attachment straight into the file, ahead of the open chunk: close that chunk
+    # first, so the job's first messages are on disk before the ~1 MB of twin.
+    sink.maybe_flush(force=True)
+    sink.add_attachment(TWIN_ATTACHMENT, data, "application/x-npz")
+    return True
+
+
+# --- the live bridge ------------------------------------------------------------------------
+
+
+class LiveBridge:
+    """Bus samples -> Foxglove channels: the log's channels and schemas, plus the extras."""
+
+    def __init__(self, foxglove: Any, context: Any = None) -> None:
+        self._fg = foxglove
+        self._context = context
+        self._channels: dict[tuple[str, str], Any] = {}
+        self.mapper = FoxgloveMapper()
+        self.forwarded = 0
+
+    def _channel(self, spec: ChannelSpec) -> Any:
+        ch = self._channels.get((spec.topic, spec.schema_name))
+        if ch is None:
+            schema = self._fg.Schema(name=spec.schema_name, encoding="jsonschema", data=spec.schema)
+            ch = self._fg.Channel(spec.topic, schema=schema, message_encoding=spec.message_encoding, context=self._context)
+            self._channels[(spec.topic, spec.schema_name)] = ch
+        return ch
+
+    def on_sample(self, r: Any) -> None:
+        type_name = r.type_name or getattr(topics.type_for_key(r.key), "__name__", "Unknown")
+        self._channel(channel_spec(r.key, type_name)).log(r.payload, log_time=r.recv_ns)
+        for fm in self.mapper.map(r.key, type_name, r.payload, r.recv_ns):
+            self._channel(channel_spec(fm.topic, fm.schema_name)).log(fm.data, log_time=r.recv_ns)
+        self.forwarded += 1
+
+
+def live(args: argparse.Namespace) -> int:
+    """`cellrt live`: serve the cell's bus to Foxglove until Ctrl-C / SIGTERM."""
+    import sys
+
+    try:
+        import foxglove
+    except ImportError:
+        raise CellrtError("needs foxglove-sdk, which is not installed: pip install 'cellrt[live]'") from None
+    from cellrt.bus import Bus, terminate_on_signals
+    from cellrt.bus_commands import bus_config
+
+    if not 0 <= args.port <= 65535:
+        raise BadInput("--port", f"{args.port} is not a port number")
+    bridge = LiveBridge(foxglove)
+    try:
+        server = foxglove.start_server(name=f"cellrt {args.cell_id}", host=args.host, port=args.port)
+    except Exception as e:  # the SDK raises its own error types (address in use, bad host)
+        raise CellrtError(f"cannot serve on {args.host}:{args.port}: {e}") from None
+    try:
+        with terminate_on_signals() as stop, Bus(bus_config(args), args.cell_id, "live") as bus:
+            bus.subscribe_raw(topics.cell_root(args.cell_id), bridge.on_sample)
+            sys.stderr.write(f"cellrt live: serving cell {args.cell_id} on ws://{args.host}:{server.port} "
+                             "(open it in Foxglove: Open connection > Foxglove WebSocket)\n")
+            sys.stderr.flush()
+            stop.wait()
+    finally:
+        server.stop()
+    sys.stderr.write(f"cellrt live: stopped after {bridge.forwarded} samples\n")
+    return 0

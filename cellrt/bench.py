@@ -27,6 +27,9 @@ BENCHMARKS: dict[str, str] = {
     "cycle": "cellrt.benchmarks.cycle",
     "dry_run": "cellrt.benchmarks.cycle:run_dry_run",
     "audit": "cellrt.benchmarks.audit",
+    "drivers": "cellrt.benchmarks.drivers",
+    "faults": "cellrt.benchmarks.faults",
+    "soak": "cellrt.benchmarks.soak",
 }
 
 

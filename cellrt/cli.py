@@ -26,6 +26,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "cellrt.job_commands",
     "cellrt.twin_commands",
     "cellrt.audit_commands",
+    "cellrt.run_commands",
 )
 
 

@@ -16,7 +16,8 @@ def register(sub) -> None:
     p.add_argument("--no-adapt", action="store_true", help="keep B fixed (no RLS update)")
     p.add_argument("--seed", type=int, help="fake plant seed (overrides the plan's [fake] seed)")
     p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
-    p.add_argument("--devices", choices=["fake"], default="fake", help="fake backends")
+    p.add_argument("--devices", choices=["fake", "protocol"], default="fake",
+                   help="fake backends, or the real drivers against protocol-level fake controllers")
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(handler="cellrt.job_commands:dry_run_main")

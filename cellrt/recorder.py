@@ -216,6 +216,9 @@ class Recorder:
             # goes straight to the file: a finished cycle is on disk before the next motion.
             self.sink.maybe_flush(force=True)
             self.sink.add_metadata(f"cycle-{rec.cycle}", {"job_id": rec.job_id, "record": r.payload.decode()})
+            # add_metadata leaves the record in the file object's buffer (~8 KiB): flush it out too, or a
+            # SIGKILL before the next periodic flush loses it (tests/faults/test_fault_recorder.py).
+            self.sink.maybe_flush(force=True)
 
     def _drain(self) -> None:
         next_stats = time.monotonic() + self._stats_period_s

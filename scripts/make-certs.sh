@@ -10,7 +10,7 @@
 # the router's access_control rules (plans/cell-tls.json5) grant rights by that CN.
 # ROUTER_SANS (default "IP:127.0.0.1,DNS:localhost") lists the names and addresses the
 # nodes use to reach the router; TLS checks the router's certificate against them, so add
-# the router host's real address, e.g. ROUTER_SANS="IP:192.168.10.1,DNS:cell-hub".
+# the router host's real address, e.g. ROUTER_SANS="IP:192.0.2.1,DNS:cell-hub".
 # DAYS (default 825) is how long the leaf certificates are valid.
 #
 # Private keys are written 0600 and DIR gets a .gitignore of "*": never commit generated

@@ -145,7 +145,7 @@ def node_config(pki, cert: str | None, ca: Path | None = None, cert_dir: Path | 
 def test_the_example_cell_file(pki, tmp_path):
     client = BusConfig.from_file(EXAMPLE)
     router = BusConfig.from_file(EXAMPLE, role="router")
-    assert client.connect == ["tls/192.168.10.1:7447"] and router.listen == ["tls/192.168.10.1:7447"]
+    assert client.connect == ["tls/192.0.2.1:7447"] and router.listen == ["tls/192.0.2.1:7447"]
     # Relative certificate paths are relative to the file; {node} stays until a node opens.
     assert client.zenoh[TLS + "connect_certificate"] == str(ROOT / "plans" / "certs" / "{node}.pem")
     assert client.zenoh[TLS + "enable_mtls"] is True

@@ -1,0 +1,132 @@
+"""`cellrt run PLAN --cell plans/cell.toml`: the same job as a dry run, on the real cell.
+
+Order, so that bad input moves nothing and a missing device is one clear line:
+1. the plan and twin (as `cellrt dry-run` checks them) and the cell file: bad input is exit 2;
+2. a bus router (unless --bus names a running one) and the recorder;
+3. preflight: each real driver (drivers/run.py) connects to its device before it joins the bus, within
+   the cell file's deadlines; a driver that cannot (wrong address, device off, a controller that never
+   answers, a Vicon that sends no frames or not our subject) exits with the reason, and we report it
+   naming the device (exit 1) without starting the job;
+4. the runtime runs the job; the children are stopped in order afterwards, also on Ctrl-C or a fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from cellrt.errors import BadInput, CellrtError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run a job on the real cell (the devices in the cell file)")
+    p.add_argument("plan", help="job plan")
+    p.add_argument("--cell", required=True, metavar="FILE", help="the cell file (plans/cell.toml)")
+    p.add_argument("--log", metavar="FILE", help="the MCAP log (default logs/<job>-<time>.mcap)")
+    p.add_argument("--no-adapt", action="store_true", help="keep B fixed (no RLS update)")
+    p.add_argument("--bus", metavar="ENDPOINT", help="a running router to use (default: start one on a free loopback port)")
+    p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.set_defaults(handler="cellrt.run_commands:run_main")
+
+
+def run_main(args: argparse.Namespace) -> int:
+    return run(args.plan, args.cell, log=args.log, adapt=False if args.no_adapt else None, endpoint=args.bus,
+               quiet=args.quiet)
+
+
+def _check_cell(plan, cell) -> None:  # noqa: ANN001 - cellrt.plan.Plan, drivers.cellfile.CellFile
+    if plan.job.cell_id != cell.cell.id:
+        raise BadInput(f"{cell.path}: cell.id", f"is {cell.cell.id!r}, the plan {plan.path} runs on {plan.job.cell_id!r}")
+    e, a = plan.envelope, cell.arm
+    if e.z_min_mm < a.z_min_mm or e.z_max_mm > a.z_max_mm:
+        raise BadInput(f"{plan.path}: envelope", f"[{e.z_min_mm}, {e.z_max_mm}] mm is wider than the arm's limits "
+                       f"[{a.z_min_mm}, {a.z_max_mm}] mm in {cell.path}: the arm would refuse what the planner makes")
+
+
+def _wait_for_drivers(group, endpoint: str, cell_id: str, timeout_s: float) -> None:  # noqa: ANN001
+    """Every driver alive on the bus, or the first one that exited, with its own reason."""
+    from cellrt import topics
+    from cellrt.bus import Bus, BusConfig
+
+    with Bus(BusConfig.client(endpoint), cell_id, "launcher") as bus:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for child in group.dead():
+                if child.name in topics.DRIVERS:
+                    raise CellrtError(f"preflight: {child.name}: {_reason(group, child)}")
+            missing = set(topics.DRIVERS) - bus.alive_nodes(timeout_s=0.3)
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise CellrtError(f"preflight: {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s")
+            time.sleep(0.1)
+
+
+def _reason(group, child) -> str:  # noqa: ANN001
+    """The driver's own error line (drivers/run.py writes one), else the tail of its output."""
+    text = child.log_path.read_text(errors="replace") if child.log_path and child.log_path.exists() else ""
+    for line in reversed(text.strip().splitlines()):
+        if ": error: " in line:
+            return line.split(": error: ", 1)[1]
+    return group.tail(child, 3) or f"exited with {child.proc.returncode}"
+
+
+def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
+        quiet: bool = False) -> int:
+    from cellrt import topics
+    from cellrt.bus import Bus, BusConfig
+    from cellrt.dryrun import DryRunOptions, _free_endpoint, _summary, prepare
+    from cellrt.launch import ProcessGroup
+    from cellrt.recorder import default_log_path
+    from cellrt.runtime import Runtime
+    from drivers import cellfile
+    from fakes.cell import start_router
+
+    t_start = time.monotonic()
+    prep = prepare(DryRunOptions(plan=plan_path))
+    cell = cellfile.load(cell_path)
+    _check_cell(prep.plan, cell)
+    plan = prep.plan
+    cell_id = plan.job.cell_id
+    log_path = Path(log) if log else default_log_path(plan.job.name, "logs")
+    say = (lambda line: None) if quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
+    child_logs = Path(tempfile.mkdtemp(prefix="cellrt-run-"))
+    connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
+                    cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
+    result = None
+    with ProcessGroup(child_logs) as group:
+        try:
+            if endpoint is None:
+                endpoint = _free_endpoint()
+                start_router(group, endpoint)
+            recorder = group.start_cellrt("recorder", "record", "--bus", endpoint, "--cell-id", cell_id, "--out", str(log_path))
+            for node in topics.DRIVERS:
+                group.start(node, ["-m", "drivers.run", node, "--bus", endpoint, "--cell", str(cell_path),
+                                   "--cell-id", cell_id])
+            say(f"preflight: connecting to the arm at {cell.arm.host}, the gripper at {cell.gripper_host}, "
+                f"the Vicon at {cell.vicon.host}")
+            _wait_for_drivers(group, endpoint, cell_id, connect_s + 15.0)
+            say(f"devices connected; recording to {log_path}")
+            with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
+                rt = Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say,
+                             cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)})
+                say(f"job {rt.job_id}: {plan.job.name}, adaptation {'on' if rt.adapt else 'off'}")
+                try:
+                    result = rt.run()
+                except KeyboardInterrupt:
+                    result = rt.result
+                    say("interrupted: arm stopped, closing the log")
+                time.sleep(0.3)  # let the last records reach the recorder
+        finally:
+            group.stop(list(topics.DRIVERS))  # drivers first: they stop their devices while the bus is up
+            group.stop(["recorder"], grace_s=20.0)
+            group.stop()
+    if recorder.proc.returncode not in (0, None):
+        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); its output is in {child_logs}")
+    if result is None:
+        return 1
+    _summary(result, log_path, time.monotonic() - t_start)
+    return 0 if result.outcome == "done" else 1

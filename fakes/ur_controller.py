@@ -1,0 +1,850 @@
+"""A fake UR controller on loopback, so the real ur_rtde (RTDEReceive/Control/IO) runs against it.
+
+    python -m fakes.ur_controller --host 127.0.0.7 [--bus EP --cell-id ID] [--frame JSON] [--pins R,F,R,F]
+
+What it speaks (LIBRARIES.md: ur-rtde 1.6.5, and ur_rtde's sources):
+- RTDE on 30004: uint16 size + uint8 command, big-endian payload. Protocol version (V),
+  controller version (v, we report 5.4: no serial-number or remote-control queries), output
+  and input recipe setup (O, I: generic, from a table of variable types), start/pause (S, P),
+  data packages (U) both ways. Outputs stream at the controller's 500 Hz (or the recipe's
+  divisor of it) to every started connection; inputs write the controller's registers and
+  the standard digital outputs (RTDEIOInterface needs no program for that).
+- The script port 30003: a `def ...: ... end` upload starts "the program", i.e. our emulation
+  of ur_rtde's control script's register handshake: the command id in input_int_register_0,
+  arguments in input double registers 0..17, async flag in input int 1; the answer in
+  output_int_register_0 (1 ready, 2 done). Realtime commands (servoL/J, speedL/J) are
+  taken every cycle and answered "ready"; other commands run once per id and answer "done"
+  when finished (a synchronous moveL when the TCP arrives), cleared by a 0.
+- The dashboard on 29999 (a few text commands; ur_rtde 1.6.5 only asks it on PolyScope >= 10).
+- A control port (default 30010) of ours, one text command per line, for fault injection and
+  statistics: `pstop`, `estop`, `clear`, `drop`, `restore`, `freeze`, `unfreeze`, `silent`,
+  `force N`, `status` (one JSON line), `servo_periods` (JSON list of ms between servoL packages).
+
+The arm: the TCP follows moveL / servoL / speedL targets at bounded speed (no dynamics);
+joints are a fixed linear map of the pose (enough for moveJ and for the state to look alive).
+
+Coupling to the plant (the fake world, over the bus like fakes/backends.FakeArm): the gripper's
+digital outputs call the world's `hold` and, once it answered, the gripper's "closed" inputs
+follow (the confirmation the gripper driver waits for); and when the TCP completes a return pass
+in the toolpath frame while the strip is held (y from ~0 to ~120 mm and back), the world's
+`form` runs with the toolpath the TCP actually followed. Both go through one ordered queue, so a
+release after a return pass reaches the world after its `form`. TCP force: while the strip is
+held, the wheel's pinch plus the bending stiffness times |z| (the world's own law), plus any
+injected extra force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import queue
+import re
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("cellrt.fake.ur")
+
+RTDE_PORT = 30004
+SCRIPT_PORT = 30003
+DASHBOARD_PORT = 29999
+CONTROL_PORT = 30010
+PERIOD_S = 0.002  # 500 Hz, an e-Series controller
+VERSION = (5, 4, 0, 0)
+
+# RTDE commands
+VERSION_CMD, CONTROLLER_VERSION, OUTPUTS, INPUTS, START, PAUSE, DATA, MESSAGE = 86, 118, 79, 73, 83, 80, 85, 77
+
+# runtime_state, robot_mode, safety_mode values and status bits (as the controller defines them)
+STOPPED, PLAYING, PAUSED = 1, 2, 4
+MODE_RUNNING = 7
+SAFETY_NORMAL, SAFETY_PROTECTIVE, SAFETY_ROBOT_EMERGENCY = 1, 3, 7
+BIT_NORMAL, BIT_PROTECTIVE, BIT_EMERGENCY = 0, 2, 7
+
+_TYPES = {
+    "BOOL": ">B", "UINT8": ">B", "UINT32": ">I", "UINT64": ">Q", "INT32": ">i", "DOUBLE": ">d",
+    "VECTOR3D": ">3d", "VECTOR6D": ">6d", "VECTOR6INT32": ">6i", "VECTOR6UINT32": ">6I",
+}
+_OUTPUT_TYPES = {
+    "timestamp": "DOUBLE", "actual_execution_time": "DOUBLE", "robot_mode": "INT32", "safety_mode": "INT32",
+    "joint_mode": "VECTOR6INT32", "actual_digital_input_bits": "UINT64", "actual_digital_output_bits": "UINT64",
+    "runtime_state": "UINT32", "robot_status_bits": "UINT32", "safety_status_bits": "UINT32",
+    "actual_tool_accelerometer": "VECTOR3D", "payload_cog": "VECTOR3D", "elbow_position": "VECTOR3D",
+    "elbow_velocity": "VECTOR3D", "output_bit_registers0_to_31": "UINT32", "output_bit_registers32_to_63": "UINT32",
+    "speed_scaling": "DOUBLE", "target_speed_fraction": "DOUBLE", "actual_momentum": "DOUBLE",
+    "actual_main_voltage": "DOUBLE", "actual_robot_voltage": "DOUBLE", "actual_robot_current": "DOUBLE",
+    "standard_analog_input0": "DOUBLE", "standard_analog_input1": "DOUBLE", "standard_analog_output0": "DOUBLE",
+    "standard_analog_output1": "DOUBLE", "payload": "DOUBLE", "tool_mode": "UINT32",
+}
+_VEC6 = ("target_q", "target_qd", "target_qdd", "target_current", "target_moment", "actual_q", "actual_qd",
+         "actual_qdd", "actual_current", "actual_moment", "joint_control_output", "actual_TCP_pose",
+         "actual_TCP_speed", "actual_TCP_force", "target_TCP_pose", "target_TCP_speed", "joint_temperatures",
+         "actual_joint_voltage", "ft_raw_wrench", "payload_inertia", "actual_current_as_torque")
+_OUTPUT_TYPES.update({k: "VECTOR6D" for k in _VEC6})
+_INPUT_TYPES = {
+    "standard_digital_output_mask": "UINT8", "standard_digital_output": "UINT8",
+    "configurable_digital_output_mask": "UINT8", "configurable_digital_output": "UINT8",
+    "tool_digital_output_mask": "UINT8", "tool_digital_output": "UINT8",
+    "speed_slider_mask": "UINT32", "speed_slider_fraction": "DOUBLE",
+    "standard_analog_output_mask": "UINT8", "standard_analog_output_type": "UINT8",
+    "standard_analog_output_0": "DOUBLE", "standard_analog_output_1": "DOUBLE",
+    "external_force_torque": "VECTOR6D", "input_bit_registers0_to_31": "UINT32",
+    "input_bit_registers32_to_63": "UINT32",
+}
+
+
+def output_type(name: str) -> str:
+    if name in _OUTPUT_TYPES:
+        return _OUTPUT_TYPES[name]
+    if re.fullmatch(r"output_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+        return "INT32"
+    if re.fullmatch(r"output_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+        return "DOUBLE"
+    if re.fullmatch(r"output_bit_register_\d+", name):
+        return "BOOL"
+    return "NOT_FOUND"
+
+
+def input_type(name: str) -> str:
+    if name in _INPUT_TYPES:
+        return _INPUT_TYPES[name]
+    if re.fullmatch(r"input_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+        return "INT32"
+    if re.fullmatch(r"input_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+        return "DOUBLE"
+    if re.fullmatch(r"input_bit_register_\d+", name):
+        return "BOOL"
+    return "NOT_FOUND"
+
+
+_ZERO: dict[str, Any] = {"VECTOR3D": [0.0] * 3, "VECTOR6D": [0.0] * 6, "VECTOR6INT32": [0] * 6, "VECTOR6UINT32": [0] * 6,
+                         "DOUBLE": 0.0}
+
+
+def _fmt(types: list[str]) -> struct.Struct:
+    return struct.Struct(">" + "".join(_TYPES[t][1:] for t in types))
+
+
+def _frame(cmd: int, payload: bytes = b"") -> bytes:
+    return struct.pack(">HB", 3 + len(payload), cmd) + payload
+
+
+# Fake kinematics: joints are a fixed invertible linear map of the pose around home (no arm geometry).
+HOME_Q = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+_J = np.diag([2.0, 2.0, 2.0, 1.0, 1.0, 1.0])
+
+
+@dataclass
+class Frame:
+    """The toolpath frame (drivers/cellfile.ToolpathFrame) as the controller needs it."""
+
+    origin_m: np.ndarray = field(default_factory=lambda: np.array([0.40, -0.20, 0.30]))
+    y_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0, 0.0]))
+    z_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+
+    def yz(self, pos: np.ndarray) -> tuple[float, float]:
+        d = pos - self.origin_m
+        return float(d @ self.y_axis) * 1000.0, float(d @ self.z_axis) * 1000.0
+
+
+@dataclass
+class Pins:
+    reference_out: int = 0
+    free_out: int = 1
+    reference_in: int = 0
+    free_in: int = 1
+
+
+class Conn:
+    """One RTDE client connection: its recipes and whether it streams."""
+
+    def __init__(self, sock: socket.socket, peer: Any) -> None:
+        self.sock, self.peer = sock, peer
+        self.outputs: list[tuple[int, list[str], struct.Struct, int]] = []  # id, names, struct, tick divisor
+        self.inputs: dict[int, tuple[list[str], struct.Struct]] = {}
+        self.started = False
+        self.setups = 0  # recipe ids count every setup, found or not, as the controller's do
+        self.setups_in = 0
+        self.lock = threading.Lock()
+        self.alive = True
+
+    def send(self, data: bytes, block: bool = True) -> bool:
+        try:
+            with self.lock:
+                if block:
+                    self.sock.sendall(data)
+                else:
+                    # The tick thread never waits on a client: a client that cannot keep up is dropped.
+                    n = self.sock.send(data, socket.MSG_DONTWAIT)
+                    if n != len(data):
+                        raise OSError("client too slow")
+            return True
+        except OSError:
+            self.close()
+            return False
+
+    def close(self) -> None:
+        self.alive = False
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+
+class Controller:
+    def __init__(self, host: str, frame: Frame, pins: Pins, plant: Any = None, control_port: int = CONTROL_PORT,
+                 max_speed_m_s: float = 1.0) -> None:
+        self.host, self.frame, self.pins, self.plant = host, frame, pins, plant
+        self.control_port = control_port
+        self.max_speed = max_speed_m_s
+        self.lock = threading.RLock()
+        self.t0 = time.monotonic()
+        self.pose = np.array([*frame.origin_m, 0.0, math.pi, 0.0])
+        self.target = self.pose.copy()
+        self.velocity = np.zeros(6)
+        self.speed = 0.0  # bound of the current motion (m/s)
+        self.mode = "idle"  # idle | linear | servo | speed
+        self.robot_mode = MODE_RUNNING
+        self.safety_mode = SAFETY_NORMAL
+        self.runtime_state = STOPPED
+        self.inputs: dict[str, Any] = {}
+        self.out_int = [0] * 48
+        self.out_double = [0.0] * 48
+        self.do_bits = 0
+        self.di_bits = 0
+        self.extra_force = 0.0
+        self.force = np.zeros(6)
+        # script emulation
+        self.executing = False
+        self.pending_done = False
+        self.current_cmd = 0
+        # faults
+        self.frozen = False
+        self.dropped = False
+        self.silent = False
+        self.gripper_stuck = False
+        # statistics
+        self.stops = 0  # stop commands received (stopL/J, servoStop, speedStop, dashboard stop, script stopl)
+        self.servo_arrivals: deque[float] = deque(maxlen=20000)
+        self.ticks = 0
+        self.overruns = 0
+        self.pstop_at: float | None = None
+        # the pass the TCP is making in the toolpath frame (for the world's `form`)
+        self._pass: list[tuple[float, float]] = []
+        self._pass_state = "idle"  # idle | forward | back
+        self.cycles_formed = 0
+        self.conns: list[Conn] = []
+        self.listeners: dict[int, socket.socket] = {}
+        self.stop = threading.Event()
+        self._plant_q: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
+
+    # --- running -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        for port, handler in ((RTDE_PORT, self._rtde_client), (SCRIPT_PORT, self._script_client),
+                              (DASHBOARD_PORT, self._dashboard_client), (self.control_port, self._control_client)):
+            self._listen(port, handler)
+        threading.Thread(target=self._tick_loop, name="tick", daemon=True).start()
+        threading.Thread(target=self._plant_worker, name="plant", daemon=True).start()
+        log.info("fake UR controller on %s (RTDE %d, script %d, dashboard %d, control %d)", self.host, RTDE_PORT,
+                 SCRIPT_PORT, DASHBOARD_PORT, self.control_port)
+
+    def _listen(self, port: int, handler: Any) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, port))
+        s.listen(16)
+        self.listeners[port] = s
+        threading.Thread(target=self._accept, args=(s, handler), name=f"accept-{port}", daemon=True).start()
+
+    def _accept(self, s: socket.socket, handler: Any) -> None:
+        while not self.stop.is_set():
+            try:
+                c, peer = s.accept()
+            except OSError:
+                return
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            threading.Thread(target=handler, args=(c, peer), daemon=True).start()
+
+    def close(self) -> None:
+        self.stop.set()
+        for s in self.listeners.values():
+            with contextlib.suppress(OSError):
+                s.close()
+        for c in list(self.conns):
+            c.close()
+
+    # --- RTDE ----------------------------------------------------------------------------
+
+    def _rtde_client(self, sock: socket.socket, peer: Any) -> None:
+        if self.dropped:
+            sock.close()
+            return
+        conn = Conn(sock, peer)
+        with self.lock:
+            self.conns.append(conn)
+        # The reader stamps servo arrivals: where the OS permits, let it wake at once (it only blocks on recv).
+        with contextlib.suppress(OSError, AttributeError):
+            import os
+
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+        try:
+            while conn.alive and not self.stop.is_set():
+                head = _recv_exact(sock, 3)
+                if head is None:
+                    break
+                size, cmd = struct.unpack(">HB", head)
+                body = _recv_exact(sock, size - 3) if size > 3 else b""
+                if body is None:
+                    break
+                if self.silent or self.frozen:
+                    continue  # a hung controller: reads, never answers
+                self._rtde_message(conn, cmd, body)
+        finally:
+            conn.close()
+            with self.lock:
+                if conn in self.conns:
+                    self.conns.remove(conn)
+
+    def _rtde_message(self, conn: Conn, cmd: int, body: bytes) -> None:
+        if cmd == VERSION_CMD:
+            conn.send(_frame(VERSION_CMD, b"\x01"))
+        elif cmd == CONTROLLER_VERSION:
+            conn.send(_frame(CONTROLLER_VERSION, struct.pack(">IIII", *VERSION)))
+        elif cmd == OUTPUTS:
+            (freq,) = struct.unpack(">d", body[:8])
+            names = [n for n in body[8:].decode().split(",") if n]
+            types = [output_type(n) for n in names]
+            conn.setups += 1
+            rid = conn.setups
+            if "NOT_FOUND" not in types:
+                divisor = max(1, round((1.0 / PERIOD_S) / max(freq, 1.0)))
+                conn.outputs.append((rid, names, _fmt(types), divisor))
+            else:
+                log.warning("output recipe asks for unknown variables: %s",
+                            [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"])
+            conn.send(_frame(OUTPUTS, bytes([rid]) + ",".join(types).encode()))
+        elif cmd == INPUTS:
+            names = [n for n in body.decode().split(",") if n]
+            types = [input_type(n) for n in names]
+            conn.setups_in += 1
+            rid = conn.setups_in
+            if "NOT_FOUND" not in types:
+                conn.inputs[rid] = (names, _fmt(types))
+            conn.send(_frame(INPUTS, bytes([rid]) + ",".join(types).encode()))
+        elif cmd == START:
+            conn.started = True
+            conn.send(_frame(START, b"\x01"))
+        elif cmd == PAUSE:
+            conn.started = False
+            conn.send(_frame(PAUSE, b"\x01"))
+        elif cmd == DATA:
+            rid = body[0]
+            recipe = conn.inputs.get(rid)
+            if recipe is None:
+                return
+            names, fmt = recipe
+            values = _unflatten(fmt.unpack(body[1:1 + fmt.size]), [input_type(n) for n in names])
+            self._inputs(dict(zip(names, values, strict=True)))
+
+    def _inputs(self, values: dict[str, Any]) -> None:
+        with self.lock:
+            self.inputs.update(values)
+            if "standard_digital_output_mask" in values:
+                mask, val = values["standard_digital_output_mask"], values.get("standard_digital_output", 0)
+                before = self.do_bits
+                self.do_bits = (self.do_bits & ~mask) | (val & mask)
+                if self.do_bits != before:
+                    self._gripper_changed()
+            if values.get("input_int_register_0") == 24:
+                self.servo_arrivals.append(time.perf_counter())
+
+    def _outputs(self) -> dict[str, Any]:
+        """Every output variable's value now (only what recipes ask for is packed)."""
+        q = HOME_Q + _J @ (self.pose - np.array([*self.frame.origin_m, 0.0, math.pi, 0.0]))
+        status = 1 | (2 if self.runtime_state == PLAYING else 0)
+        safety_bits = 1 << {SAFETY_NORMAL: BIT_NORMAL, SAFETY_PROTECTIVE: BIT_PROTECTIVE}.get(self.safety_mode, BIT_EMERGENCY)
+        out: dict[str, Any] = {
+            "timestamp": time.monotonic() - self.t0,
+            "actual_q": list(q), "target_q": list(q), "actual_TCP_pose": list(self.pose),
+            "target_TCP_pose": list(self.target if self.mode in ("linear", "servo") else self.pose),
+            "actual_TCP_speed": list(self.velocity), "target_TCP_speed": list(self.velocity),
+            "actual_TCP_force": list(self.force), "ft_raw_wrench": list(self.force),
+            "actual_digital_input_bits": self.di_bits, "actual_digital_output_bits": self.do_bits,
+            "robot_mode": self.robot_mode, "safety_mode": self.safety_mode, "joint_mode": [253] * 6,
+            "runtime_state": self.runtime_state, "robot_status_bits": status, "safety_status_bits": safety_bits,
+            "speed_scaling": 1.0, "target_speed_fraction": 1.0, "joint_temperatures": [30.0] * 6,
+            "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0, "actual_joint_voltage": [48.0] * 6,
+            "actual_execution_time": 0.1,
+        }
+        for i in range(48):
+            out[f"output_int_register_{i}"] = self.out_int[i]
+            out[f"output_double_register_{i}"] = self.out_double[i]
+        return out
+
+    def _broadcast(self) -> None:
+        if not self.conns:
+            return
+        values = self._outputs()
+        for conn in list(self.conns):
+            if not conn.started:
+                continue
+            for rid, names, fmt, divisor in conn.outputs:
+                if self.ticks % divisor:
+                    continue
+                flat = _flatten([values.get(n, _ZERO.get(output_type(n), 0)) for n in names])
+                if not conn.send(_frame(DATA, bytes([rid]) + fmt.pack(*flat)), block=False):
+                    break
+
+    # --- the control script's handshake and the arm ------------------------------------------
+
+    def _tick_loop(self) -> None:
+        next_t = time.perf_counter()
+        while not self.stop.is_set():
+            next_t += PERIOD_S
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.overruns += 1
+                if delay < -0.05:  # far behind (the machine was busy): do not try to catch up
+                    next_t = time.perf_counter()
+            if self.frozen:
+                continue
+            try:
+                with self.lock:
+                    self.ticks += 1
+                    if self.runtime_state == PLAYING and self.safety_mode == SAFETY_NORMAL:
+                        self._script_step()
+                    self._move()
+                    self._update_force()
+                    self._track_pass()
+                    self._broadcast()
+            except Exception:  # a bug here must not look like a frozen controller: say it, go on
+                log.exception("controller tick failed")
+
+    def _reg(self, kind: str, i: int) -> Any:
+        return self.inputs.get(f"input_{kind}_register_{i}", 0 if kind == "int" else 0.0)
+
+    def _pose_arg(self) -> np.ndarray:
+        return np.array([self._reg("double", i) for i in range(6)], dtype=float)
+
+    def _script_step(self) -> None:
+        cmd = int(self._reg("int", 0))
+        if cmd in (24, 11, 9, 10, 6, 25, 26, 27, 38, 58):
+            self._realtime(cmd)
+            self.out_int[0] = 1
+        elif cmd == 0:
+            self.executing = False
+            self.pending_done = False
+            self.out_int[0] = 1
+        else:
+            if not self.executing:
+                self.executing = True
+                self.current_cmd = cmd
+                self._command(cmd)
+            if self.pending_done and self.mode == "idle":
+                self.pending_done = False
+                self.out_int[0] = 2
+
+    def _realtime(self, cmd: int) -> None:
+        if cmd == 24:  # servoL: pose, speed, acceleration, time, lookahead, gain
+            self.target = self._pose_arg()
+            self.mode = "servo"
+            self.speed = self.max_speed
+        elif cmd == 11:  # servoJ
+            self.target = self._pose_from_q(self._pose_arg())
+            self.mode = "servo"
+            self.speed = self.max_speed
+        elif cmd == 10:  # speedL
+            self.velocity = self._pose_arg()
+            self.mode = "speed"
+        # others (speedJ, force mode, ...) are accepted and ignored
+
+    def _pose_from_q(self, q: np.ndarray) -> np.ndarray:
+        return np.array([*self.frame.origin_m, 0.0, math.pi, 0.0]) + np.linalg.solve(_J, q - HOME_Q)
+
+    def _command(self, cmd: int) -> None:
+        if cmd in (1, 3):  # moveJ / moveL: target, speed, acceleration, async
+            target = self._pose_arg()
+            self.target = self._pose_from_q(target) if cmd == 1 else target
+            self.speed = min(max(float(self._reg("double", 6)), 1e-4), self.max_speed)
+            self.mode = "linear"
+            if int(self._reg("int", 1)) == 1:
+                self.out_int[0] = 2  # async: done at once, the motion goes on
+            else:
+                self.pending_done = True
+        elif cmd in (15, 16, 33, 34):  # speedStop, servoStop, stopL, stopJ
+            self.stops += 1
+            self._halt()
+            self.out_int[0] = 2
+        elif cmd == 31:  # triggerProtectiveStop
+            self.protective_stop()
+        elif cmd == 47:  # isSteady
+            self.out_int[1] = 1 if self.mode == "idle" else 0
+            self.out_int[0] = 2
+        elif cmd == 255:  # stopScript
+            self._halt()
+            self.runtime_state = STOPPED
+        else:
+            self.out_int[0] = 2  # anything else: accepted, nothing to emulate
+
+    def _halt(self) -> None:
+        self.mode = "idle"
+        self.target = self.pose.copy()
+        self.velocity = np.zeros(6)
+
+    def _move(self) -> None:
+        before = self.pose.copy()
+        if self.mode in ("linear", "servo"):
+            d = self.target[:3] - self.pose[:3]
+            dist = float(np.linalg.norm(d))
+            step = self.speed * PERIOD_S
+            if dist <= step:
+                self.pose = self.target.copy()
+                if self.mode == "linear":
+                    self.mode = "idle"
+            else:
+                self.pose[:3] += d / dist * step
+                self.pose[3:] = self.target[3:]
+        elif self.mode == "speed":
+            self.pose[:3] += self.velocity[:3] * PERIOD_S
+        self.velocity = (self.pose - before) / PERIOD_S if self.mode != "speed" else self.velocity
+
+    # --- plant coupling -------------------------------------------------------------------
+
+    def _held(self) -> tuple[bool, bool]:
+        return bool(self.do_bits >> self.pins.reference_out & 1), bool(self.do_bits >> self.pins.free_out & 1)
+
+    def _update_force(self) -> None:
+        from fakes.world import BEND_STIFFNESS_N_PER_MM, PINCH_FORCE_N
+
+        ref, free = self._held()
+        y, z = self.frame.yz(self.pose[:3])
+        in_wheel = (ref or free) and -5.0 <= y <= 125.0
+        f = PINCH_FORCE_N + BEND_STIFFNESS_N_PER_MM * abs(z) if in_wheel else 0.0
+        self.force = np.array([0.0, 0.0, f + self.extra_force, 0.0, 0.0, 0.0])
+
+    def _track_pass(self) -> None:
+        """Watch the TCP in the toolpath frame; a completed forward + return pass forms the strip."""
+        ref, free = self._held()
+        y, z = self.frame.yz(self.pose[:3])
+        if not (ref and free):
+            self._pass_state, self._pass = "idle", []
+            return
+        if self._pass_state == "idle":
+            if abs(y) < 0.5:
+                self._pass = [(y, z)]
+            elif self._pass and y > 0.5:
+                self._pass_state = "forward"
+        if self._pass_state == "forward":
+            if y >= self._pass[-1][0]:
+                self._pass.append((y, z))
+            if y >= 119.5:
+                self._pass_state = "back"
+        elif self._pass_state == "back" and y <= 0.5:
+            ys = np.array([p[0] for p in self._pass])
+            zs = np.array([p[1] for p in self._pass])
+            grid = np.linspace(0.0, 120.0, 20)
+            z_path = np.interp(grid, ys, zs)
+            z_path[0] = 0.0
+            self._pass_state, self._pass = "idle", [(y, z)]
+            self.cycles_formed += 1
+            self._plant_q.put(("form", {"z": z_path.tolist()}))
+
+    def _gripper_changed(self) -> None:
+        ref, free = self._held()
+        self._plant_q.put(("hold", {"reference": ref, "free": free}))
+
+    def _plant_worker(self) -> None:
+        """One ordered queue to the world: a release after a return pass reaches it after the `form`."""
+        while not self.stop.is_set():
+            try:
+                action, args = self._plant_q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                if self.plant is not None:
+                    if action == "form":
+                        self.plant.form(args["z"])
+                    else:
+                        self.plant.hold(args["reference"], args["free"])
+            except Exception as e:  # the world is a test fixture; never kill the controller for it
+                log.error("plant %s failed: %s", action, e)
+            if action == "hold" and not self.gripper_stuck:
+                time.sleep(0.02)  # the gripper's jaws take a moment before its sensors switch
+                with self.lock:
+                    di = self.di_bits
+                    for out_pin, in_pin in ((self.pins.reference_out, self.pins.reference_in),
+                                            (self.pins.free_out, self.pins.free_in)):
+                        bit = 1 << in_pin
+                        di = (di | bit) if self.do_bits >> out_pin & 1 else (di & ~bit)
+                    self.di_bits = di
+
+    # --- faults ---------------------------------------------------------------------------
+
+    def protective_stop(self) -> None:
+        with self.lock:
+            self.safety_mode = SAFETY_PROTECTIVE
+            self.runtime_state = PAUSED
+            self._halt()
+            self.pstop_at = time.time()
+        log.warning("protective stop")
+
+    def emergency_stop(self) -> None:
+        with self.lock:
+            self.safety_mode = SAFETY_ROBOT_EMERGENCY
+            self.runtime_state = STOPPED
+            self._halt()
+
+    def clear(self) -> None:
+        with self.lock:
+            self.safety_mode = SAFETY_NORMAL
+            self.extra_force = 0.0
+            if self.runtime_state == PAUSED:
+                self.runtime_state = STOPPED  # as on the robot: a protective stop ends the program
+
+    def drop(self) -> None:
+        """Close every client connection and refuse new ones until `restore`."""
+        self.dropped = True
+        for port in (RTDE_PORT, SCRIPT_PORT, DASHBOARD_PORT):
+            s = self.listeners.pop(port, None)
+            if s is not None:
+                with contextlib.suppress(OSError):
+                    s.close()
+        for c in list(self.conns):
+            c.close()
+
+    def restore(self) -> None:
+        self.dropped = False
+        for port, handler in ((RTDE_PORT, self._rtde_client), (SCRIPT_PORT, self._script_client),
+                              (DASHBOARD_PORT, self._dashboard_client)):
+            if port not in self.listeners:
+                self._listen(port, handler)
+
+    # --- script port, dashboard, control port -------------------------------------------------
+
+    def _script_client(self, sock: socket.socket, peer: Any) -> None:
+        buf = ""
+        with sock:
+            sock.settimeout(0.5)
+            while not self.stop.is_set() and not self.dropped:
+                try:
+                    data = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                buf += data.decode(errors="replace")
+                if buf.lstrip().startswith("def ") or buf.lstrip().startswith("sec "):
+                    if re.search(r"^end\s*$", buf, re.M):
+                        log.info("control script uploaded (%d bytes): program running", len(buf))
+                        with self.lock:
+                            self._halt()
+                            self.executing = self.pending_done = False
+                            self.out_int[0] = 1
+                            if self.safety_mode == SAFETY_NORMAL:
+                                self.runtime_state = PLAYING
+                        buf = ""
+                else:
+                    lines, _, buf = buf.rpartition("\n")
+                    for line in lines.splitlines():
+                        if re.match(r"\s*(stopl|stopj|halt)\b", line):
+                            with self.lock:
+                                self.stops += 1
+                                self._halt()
+
+    def _dashboard_client(self, sock: socket.socket, peer: Any) -> None:
+        with sock, sock.makefile("rwb", buffering=0) as f:
+            f.write(b"Connected: Universal Robots Dashboard Server\n")
+            for raw in f:
+                line = raw.decode(errors="replace").strip()
+                reply = self._dashboard(line.lower())
+                f.write((reply + "\n").encode())
+                if line.lower() == "quit":
+                    return
+
+    def _dashboard(self, cmd: str) -> str:
+        with self.lock:
+            if cmd == "polyscopeversion":
+                return "URSoftware {}.{}.{}.{} (fake)".format(*VERSION)
+            if cmd == "get serial number":
+                return "20205500000"
+            if cmd == "is in remote control":
+                return "true"
+            if cmd == "robotmode":
+                return "Robotmode: RUNNING"
+            if cmd == "safetystatus" or cmd == "safetymode":
+                return "Safetystatus: " + {1: "NORMAL", 3: "PROTECTIVE_STOP", 7: "ROBOT_EMERGENCY_STOP"}[self.safety_mode]
+            if cmd == "running":
+                return f"Program running: {'true' if self.runtime_state == PLAYING else 'false'}"
+            if cmd == "programstate":
+                return "PLAYING rtde_control" if self.runtime_state == PLAYING else "STOPPED <unnamed>"
+            if cmd == "stop":
+                self.stops += 1
+                self._halt()
+                self.runtime_state = STOPPED
+                return "Stopped"
+            if cmd == "unlock protective stop":
+                self.clear()
+                return "Protective stop releasing"
+            if cmd in ("close safety popup", "close popup"):
+                return "closing safety popup"
+            if cmd == "power on":
+                return "Powering on"
+            if cmd == "brake release":
+                return "Brake releasing"
+            if cmd == "quit":
+                return "Disconnected"
+        return f"could not understand: '{cmd}'"
+
+    def _control_client(self, sock: socket.socket, peer: Any) -> None:
+        with sock, sock.makefile("rwb", buffering=0) as f:
+            for raw in f:
+                try:
+                    reply = self.control(raw.decode().strip())
+                except Exception as e:
+                    reply = f"error {e}"
+                f.write((reply + "\n").encode())
+
+    def control(self, line: str) -> str:
+        word, _, arg = line.partition(" ")
+        if word == "pstop":
+            self.protective_stop()
+        elif word == "estop":
+            self.emergency_stop()
+        elif word == "clear":
+            self.clear()
+        elif word == "drop":
+            self.drop()
+        elif word == "restore":
+            self.restore()
+        elif word == "freeze":
+            self.frozen = True
+        elif word == "unfreeze":
+            self.frozen = False
+        elif word == "silent":
+            self.silent = arg != "off"
+        elif word == "gripper_stuck":
+            self.gripper_stuck = arg != "off"
+        elif word == "force":
+            with self.lock:
+                self.extra_force = float(arg)
+        elif word == "status":
+            with self.lock:
+                y, z = self.frame.yz(self.pose[:3])
+                return json.dumps({
+                    "pose": self.pose.tolist(), "y_mm": y, "z_mm": z, "mode": self.mode,
+                    "runtime_state": self.runtime_state, "safety_mode": self.safety_mode, "do": self.do_bits,
+                    "di": self.di_bits, "connections": len(self.conns), "ticks": self.ticks,
+                    "overruns": self.overruns, "cycles_formed": self.cycles_formed, "pstop_at": self.pstop_at, "stops": self.stops,
+                })
+        elif word == "servo_periods":
+            t = list(self.servo_arrivals)
+            self.servo_arrivals.clear()
+            return json.dumps([round((b - a) * 1e3, 4) for a, b in zip(t, t[1:], strict=False)])
+        else:
+            return f"error unknown command {word!r}"
+        return "ok"
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+    buf = bytearray()
+    while len(buf) < n:
+        try:
+            chunk = sock.recv(n - len(buf))
+        except OSError:
+            return None
+        if not chunk:
+            return None
+        buf += chunk
+    return bytes(buf)
+
+
+def _flatten(values: list[Any]) -> list[Any]:
+    out: list[Any] = []
+    for v in values:
+        if isinstance(v, list | tuple):
+            out.extend(v)
+        else:
+            out.append(v)
+    return out
+
+
+def _unflatten(flat: tuple[Any, ...], types: list[str]) -> list[Any]:
+    out, i = [], 0
+    for t in types:
+        n = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}.get(t, 1)
+        out.append(list(flat[i:i + n]) if n > 1 else flat[i])
+        i += n
+    return out
+
+
+class PlantCoupling:
+    """The world's `form` and `hold`, reached over the bus like fakes/backends.FakeArm does."""
+
+    def __init__(self, bus: Any) -> None:
+        from fakes.world import PlantLink
+
+        self.link = PlantLink(bus, "ur-controller")
+
+    def form(self, z_mm: list[float]) -> None:
+        from cellrt import messages as m
+        from cellrt.twin.chebyshev import y_grid
+
+        tp = m.Toolpath(job_id="fake-ur", cycle=0, y_mm=y_grid().tolist(), z_mm=z_mm)
+        res = self.link.call("form", toolpath=tp)
+        log.info("world formed cycle %s", res.get("cycle"))
+
+    def hold(self, reference: bool, free: bool) -> None:
+        self.link.call("hold", reference=reference, free=free)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fakes.ur_controller")
+    p.add_argument("--host", required=True, help="loopback address to serve on, e.g. 127.0.0.7")
+    p.add_argument("--control-port", type=int, default=CONTROL_PORT)
+    p.add_argument("--bus", help="router endpoint: couple to the fake world (form, hold)")
+    p.add_argument("--cell-id", default="cell1")
+    p.add_argument("--frame", default="", help='toolpath frame as JSON {"origin_m": [...], "y_axis": [...], "z_axis": [...]}')
+    p.add_argument("--pins", default="0,1,0,1", help="gripper pins: reference out, free out, reference in, free in")
+    p.add_argument("--max-speed", type=float, default=1.0, help="TCP speed bound (m/s)")
+    a = p.parse_args(argv)
+    from cellrt.bus import Bus, BusConfig, terminate_on_signals
+    from cellrt.log import setup_logging
+
+    setup_logging()
+    fr = json.loads(a.frame) if a.frame else {}
+    frame = Frame(**{k: np.asarray(fr[k], dtype=float) for k in ("origin_m", "y_axis", "z_axis") if k in fr})
+    pins = Pins(*[int(x) for x in a.pins.split(",")])
+    with terminate_on_signals() as stop, contextlib.ExitStack() as stack:
+        plant = None
+        if a.bus:
+            bus = stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "ur-controller"))
+            plant = PlantCoupling(bus)
+        ctl = Controller(a.host, frame, pins, plant, a.control_port, a.max_speed)
+        ctl.start()
+        print(f"ready {a.host}", flush=True)
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            ctl.close()
+    return 0
+
+
+if __name__ == "__main__":
+    logging.captureWarnings(True)
+    sys.exit(main())

@@ -1,0 +1,331 @@
+"""A fake Vicon DataStream server on loopback, so the real SDK (pyvicon-datastream) runs against it.
+
+    python -m fakes.vicon_server --host 127.0.0.8 [--bus EP --cell-id ID | --standalone-seed N] [--rate 100]
+
+The wire (LIBRARIES.md, and the SDK's ViconCGStream* / CGStreamReaderWriter sources in the sdist):
+TCP port 801, little-endian, nested blocks [uint32 enum][uint32 length][body]; a packet is one
+block of enum Objects (0x1a2b0001) holding object blocks. Strings and vectors are a uint32 count
+then the items; fixed arrays are the items alone. The server speaks first: an ObjectEnums packet
+(the object kinds it can send). The client asks with RequestFrame (bool streaming: false = pull one
+frame, true = push every frame) or RequestNextFrame; everything else it sends (ObjectEnums, Filter,
+Ping, ...) needs no answer here. A frame packet carries StreamInfo (frame period in 135 MHz ticks),
+SubjectInfo (the subject's marker names and ids), FrameInfo (frame id) and LabeledRecons (subject id,
+marker id, radius, position mm, covariance, trajectory id) for every marker that is not occluded:
+an occluded marker is simply absent, which the SDK reports as occluded.
+
+Frames come from the fake world at `--rate` Hz (its `frames` action through fakes.world.PlantLink,
+one frame per period), so what the camera sees is the strip the arm formed.
+
+Control port (default 30011), one command per line: `occlude T3L,T3R` (until `clear`), `occlude_for N
+T3L,..` (the next N frames), `clear`, `silent` / `silent off` (accept clients, send them nothing),
+`drop` (close every client), `status` (one JSON line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import socket
+import struct
+import sys
+import threading
+import time
+from typing import Any
+
+log = logging.getLogger("cellrt.fake.vicon")
+
+PORT = 801
+CONTROL_PORT = 30011
+OBJECTS = 0x1A2B0001
+OBJECT_ENUMS, REQUEST_FRAME, REQUEST_NEXT_FRAME = 100001, 100002, 100008
+STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS = 1, 2, 5, 6
+TICKS_PER_S = 135_000_000
+SUBJECT_ID = 1
+
+
+def block(enum: int, body: bytes) -> bytes:
+    return struct.pack("<II", enum, len(body)) + body
+
+
+def string(s: str) -> bytes:
+    b = s.encode()
+    return struct.pack("<I", len(b)) + b
+
+
+def object_enums() -> bytes:
+    enums = sorted([STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS])
+    return block(OBJECTS, block(OBJECT_ENUMS, struct.pack("<I", len(enums)) + b"".join(struct.pack("<I", e) for e in enums)))
+
+
+def frame_packet(frame_id: int, rate_hz: float, subject: str, labels: list[str],
+                 markers: dict[str, tuple[float, float, float]]) -> bytes:
+    """One frame: the subject's markers (ids = index + 1) and the positions of those seen."""
+    stream = block(STREAM_INFO, struct.pack("<q", int(TICKS_PER_S / rate_hz)))
+    info = struct.pack("<I", SUBJECT_ID) + string(subject)
+    info += struct.pack("<I", 0)  # no segments: a marker-only subject
+    info += struct.pack("<I", len(labels)) + b"".join(struct.pack("<I", i + 1) + string(k) for i, k in enumerate(labels))
+    info += struct.pack("<I", 0)  # no attachments
+    recons = []
+    for i, k in enumerate(labels):
+        if k in markers:
+            x, y, z = markers[k]
+            recons.append(struct.pack("<IId3d9dI", SUBJECT_ID, i + 1, 7.0, x, y, z, *([0.0] * 9), i + 1))
+    body = stream + block(SUBJECT_INFO, info) + block(FRAME_INFO, struct.pack("<I", frame_id))
+    body += block(LABELED_RECONS, struct.pack("<I", len(recons)) + b"".join(recons))
+    return block(OBJECTS, body)
+
+
+class Client:
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.streaming = False
+        self.want_next = False
+        self.lock = threading.Lock()
+        self.alive = True
+
+    def send(self, data: bytes) -> None:
+        try:
+            with self.lock:
+                self.sock.sendall(data)
+        except OSError:
+            self.close()
+
+    def close(self) -> None:
+        self.alive = False
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+
+class ViconServer:
+    def __init__(self, host: str, source: Any, subject: str = "coupon", rate_hz: float = 100.0,
+                 control_port: int = CONTROL_PORT) -> None:
+        self.host, self.source, self.subject, self.rate_hz = host, source, subject, rate_hz
+        self.control_port = control_port
+        self.labels: list[str] = []
+        self.latest = b""
+        self.frame_id = 0
+        self.occluded: set[str] = set()
+        self.occlude_for: dict[str, int] = {}
+        self.silent = False
+        self.clients: list[Client] = []
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self.listeners: list[socket.socket] = []
+        self.errors = 0
+
+    def start(self) -> None:
+        for port, handler in ((PORT, self._client), (self.control_port, self._control_client)):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((self.host, port))
+            s.listen(8)
+            self.listeners.append(s)
+            threading.Thread(target=self._accept, args=(s, handler), daemon=True).start()
+        threading.Thread(target=self._produce, name="camera", daemon=True).start()
+        log.info("fake Vicon on %s:%d at %.0f Hz (control %d)", self.host, PORT, self.rate_hz, self.control_port)
+
+    def close(self) -> None:
+        self.stop.set()
+        for s in self.listeners:
+            with contextlib.suppress(OSError):
+                s.close()
+        for c in list(self.clients):
+            c.close()
+
+    def _accept(self, s: socket.socket, handler: Any) -> None:
+        while not self.stop.is_set():
+            try:
+                c, _ = s.accept()
+            except OSError:
+                return
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            threading.Thread(target=handler, args=(c,), daemon=True).start()
+
+    # the camera --------------------------------------------------------------------------------
+
+    def _produce(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+            if next_t < time.monotonic() - 0.5:
+                next_t = time.monotonic()
+            try:
+                frame = self.source.frame()  # [(label, (x, y, z), occluded), ...]
+            except Exception as e:  # the world may be starting or gone: no frame this period
+                self.errors += 1
+                if self.errors in (1, 100):
+                    log.warning("no frame from the world: %s", e)
+                continue
+            if not self.labels:
+                self.labels = [k for k, _, _ in frame]
+            seen = {}
+            for label, xyz, occ in frame:
+                if occ or label in self.occluded:
+                    continue
+                if self.occlude_for.get(label, 0) > 0:
+                    self.occlude_for[label] -= 1
+                    continue
+                seen[label] = tuple(float(v) for v in xyz)
+            with self.cond:
+                self.frame_id += 1
+                self.latest = frame_packet(self.frame_id, self.rate_hz, self.subject, self.labels, seen)
+                self.cond.notify_all()
+            if not self.silent:
+                for c in list(self.clients):
+                    if c.streaming or c.want_next:
+                        c.want_next = False
+                        c.send(self.latest)
+
+    # clients ----------------------------------------------------------------------------------
+
+    def _client(self, sock: socket.socket) -> None:
+        client = Client(sock)
+        self.clients.append(client)
+        try:
+            client.send(object_enums())
+            while client.alive and not self.stop.is_set():
+                head = _recv_exact(sock, 8)
+                if head is None:
+                    return
+                enum, length = struct.unpack("<II", head)
+                body = _recv_exact(sock, length) if length else b""
+                if body is None or enum != OBJECTS:
+                    return
+                self._requests(client, body)
+        finally:
+            client.close()
+            if client in self.clients:
+                self.clients.remove(client)
+
+    def _requests(self, client: Client, body: bytes) -> None:
+        i = 0
+        while i + 8 <= len(body):
+            enum, length = struct.unpack_from("<II", body, i)
+            payload = body[i + 8:i + 8 + length]
+            i += 8 + length
+            if self.silent:
+                continue
+            if enum == REQUEST_FRAME:
+                client.streaming = bool(payload[0]) if payload else False
+                with self.cond:
+                    latest = self.latest
+                if latest:
+                    client.send(latest)
+                else:
+                    client.want_next = True
+            elif enum == REQUEST_NEXT_FRAME:
+                client.want_next = True
+
+    def _control_client(self, sock: socket.socket) -> None:
+        with sock, sock.makefile("rwb", buffering=0) as f:
+            for raw in f:
+                try:
+                    reply = self.control(raw.decode().strip())
+                except Exception as e:
+                    reply = f"error {e}"
+                f.write((reply + "\n").encode())
+
+    def control(self, line: str) -> str:
+        word, _, arg = line.partition(" ")
+        if word == "occlude":
+            self.occluded |= {k for k in arg.split(",") if k}
+        elif word == "occlude_for":
+            n, _, labels = arg.partition(" ")
+            for k in labels.split(","):
+                if k:
+                    self.occlude_for[k] = int(n)
+        elif word == "clear":
+            self.occluded.clear()
+            self.occlude_for.clear()
+        elif word == "silent":
+            self.silent = arg != "off"
+        elif word == "drop":
+            for c in list(self.clients):
+                c.close()
+        elif word == "status":
+            return json.dumps({"frame_id": self.frame_id, "clients": len(self.clients), "labels": len(self.labels),
+                               "occluded": sorted(self.occluded), "errors": self.errors})
+        else:
+            return f"error unknown command {word!r}"
+        return "ok"
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+    buf = bytearray()
+    while len(buf) < n:
+        try:
+            chunk = sock.recv(n - len(buf))
+        except OSError:
+            return None
+        if not chunk:
+            return None
+        buf += chunk
+    return bytes(buf)
+
+
+class WorldSource:
+    """Frames from the fake world over the bus (the strip the arm formed)."""
+
+    def __init__(self, bus: Any) -> None:
+        from fakes.world import PlantLink
+
+        self.link = PlantLink(bus, "vicon-server")
+
+    def frame(self) -> list[tuple[str, Any, bool]]:
+        return [tuple(x) for x in self.link.call("frames", timeout_s=1.0, frames=1)["frames"][0]]
+
+
+class PlantSource:
+    """Frames from a plant of our own (no world): for the SDK tests and the benchmark."""
+
+    def __init__(self, seed: int) -> None:
+        import numpy as np
+
+        from fakes.plant import Plant
+
+        self.plant = Plant(seed=seed)
+        self.rng = np.random.default_rng(seed)
+
+    def frame(self) -> list[tuple[str, Any, bool]]:
+        return [(k, xyz, occ) for k, xyz, occ in self.plant.markers(self.rng)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fakes.vicon_server")
+    p.add_argument("--host", required=True, help="loopback address to serve on, e.g. 127.0.0.8")
+    p.add_argument("--control-port", type=int, default=CONTROL_PORT)
+    p.add_argument("--bus", help="router endpoint: frames from the fake world")
+    p.add_argument("--cell-id", default="cell1")
+    p.add_argument("--standalone-seed", type=int, default=0, help="without --bus: a plant of our own with this seed")
+    p.add_argument("--subject", default="coupon")
+    p.add_argument("--rate", type=float, default=100.0)
+    a = p.parse_args(argv)
+    from cellrt.bus import Bus, BusConfig, terminate_on_signals
+    from cellrt.log import setup_logging
+
+    setup_logging()
+    with terminate_on_signals() as stop, contextlib.ExitStack() as stack:
+        if a.bus:
+            source: Any = WorldSource(stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "vicon-server")))
+        else:
+            source = PlantSource(a.standalone_seed)
+        server = ViconServer(a.host, source, a.subject, a.rate, a.control_port)
+        server.start()
+        print(f"ready {a.host}", flush=True)
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    logging.captureWarnings(True)
+    sys.exit(main())

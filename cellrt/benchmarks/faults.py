@@ -483,4 +483,12 @@ def run(report) -> dict[str, float]:
         whole = "complete" if out.log_state and out.log_state.complete else "cut off"
         report(f"faults: runtime SIGKILLed: log {whole}, {loss:.3f} s of the runtime's messages missing")
         figures["runtime_kill_loss_s"] = loss
+        # Resume that interrupted job from its log: rebuild, re-sync, finish (process start-up included).
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "cellrt.cli", "resume", str(out.log_path), "--quiet",
+                            "--log", str(tmp / "resumed.mcap")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        if r.returncode != 0:
+            raise RuntimeError(f"faults: resume failed (exit {r.returncode}): {r.stderr.strip().splitlines()[-1:]}")
+        figures["resume_s"] = time.perf_counter() - t0
+        report(f"faults: resumed the killed job to its end in {figures['resume_s']:.1f} s")
     return figures

@@ -187,7 +187,11 @@ def run_job(opts: DryRunOptions):
             group.stop(["recorder"], grace_s=20.0)
             group.stop(["router"])
     if recorder.proc.returncode not in (0, None):
-        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); its output is in {child_logs}")
+        part = log_path.with_name(log_path.name + ".part")
+        kept = part if part.exists() else log_path
+        # Point the operator at what was saved: `cellrt audit` reads a cut-off log up to its last chunk.
+        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); the log so far is {kept}, "
+                          f"the recorder's output is in {child_logs}")
     # The children's output is kept only to explain a failed recorder (above). Left behind, one
     # directory per job piles up in the temp dir (tests/test_soak.py found it).
     shutil.rmtree(child_logs, ignore_errors=True)

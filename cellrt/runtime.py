@@ -336,7 +336,10 @@ class Runtime(CycleModel):
         )
         # Disarm with fresh waits (the job's own waits are cancelled by now).
         closing = self.cmd.without_cancel()
+        alive = self._watch.alive if self._watch is not None else set(topics.DRIVERS)
         for node in topics.DRIVERS:
+            if node not in alive:  # gone (killed, cut off): waiting out a deadline on it helps nobody
+                continue
             try:
                 closing.send(node, "disarm", 1.0)
             except Exception:

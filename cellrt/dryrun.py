@@ -171,27 +171,15 @@ def run_job(opts: DryRunOptions):
                 start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
                                             (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip))
             say(f"{opts.devices} cell up on {endpoint}; recording to {log_path}")
-            with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
-                rt = Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
-                             options=options, resume=point, confirm=_confirm(opts), cell_file=cell_text)
-                say(f"job {rt.job_id}: {plan.job.name}, adaptation {'on' if rt.adapt else 'off'}, seed {prep.seed}")
-                try:
-                    result = rt.run()
-                except KeyboardInterrupt:
-                    result = rt.result
-                    say("interrupted: arm stopped, closing the log")
-                time.sleep(0.3)  # let the last records reach the recorder
+            result = drive(
+                endpoint, cell_id, say,
+                lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
+                                    options=options, resume=point, confirm=_confirm(opts), cell_file=cell_text),
+                f", seed {prep.seed}",
+            )
         finally:
-            group.stop(list(DRIVERS))  # drivers first: they stop their devices while the devices still answer
-            group.stop([c.name for c in group.children if c.name not in ("recorder", "router")])
-            group.stop(["recorder"], grace_s=20.0)
-            group.stop(["router"])
-    if recorder.proc.returncode not in (0, None):
-        part = log_path.with_name(log_path.name + ".part")
-        kept = part if part.exists() else log_path
-        # Point the operator at what was saved: `cellrt audit` reads a cut-off log up to its last chunk.
-        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); the log so far is {kept}, "
-                          f"the recorder's output is in {child_logs}")
+            stop_cell(group)
+    check_recorder(recorder, log_path, child_logs)
     # The children's output is kept only to explain a failed recorder (above). Left behind, one
     # directory per job piles up in the temp dir (tests/test_soak.py found it).
     shutil.rmtree(child_logs, ignore_errors=True)
@@ -199,6 +187,39 @@ def run_job(opts: DryRunOptions):
     if result is None:
         return 1, None, log_path, wall
     return (0 if result.outcome == "done" else 1), result, log_path, wall
+
+
+def drive(endpoint: str, cell_id: str, say, make_runtime, detail: str = ""):
+    """Join the bus as the runtime, run the job; Ctrl-C still ends in a safe stop and a closed log."""
+
+    with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
+        rt = make_runtime(bus)
+        say(f"job {rt.job_id}: {rt.plan.job.name}, adaptation {'on' if rt.adapt else 'off'}{detail}")
+        try:
+            result = rt.run()
+        except KeyboardInterrupt:
+            result = rt.result
+            say("interrupted: arm stopped, closing the log")
+        time.sleep(0.3)  # let the last records reach the recorder
+    return result
+
+
+def stop_cell(group: ProcessGroup) -> None:
+    """Stop a job's processes in order: the drivers first (they stop their devices while the devices
+    and the bus still answer), then the rest, then the recorder (it closes the log), the router last."""
+    group.stop(list(DRIVERS))
+    group.stop([c.name for c in group.children if c.name not in ("recorder", "router")])
+    group.stop(["recorder"], grace_s=20.0)
+    group.stop(["router"])
+
+
+def check_recorder(recorder, log_path: Path, child_logs: Path) -> None:
+    if recorder.proc.returncode not in (0, None):
+        part = log_path.with_name(log_path.name + ".part")
+        kept = part if part.exists() else log_path
+        # Point the operator at what was saved: `cellrt audit` reads a cut-off log up to its last chunk.
+        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); the log so far is {kept}, "
+                          f"the recorder's output is in {child_logs}")
 
 
 def _confirm(opts: DryRunOptions):

@@ -77,8 +77,15 @@ def _reason(group, child) -> str:  # noqa: ANN001
 def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
         quiet: bool = False) -> int:
     from cellrt import topics
-    from cellrt.bus import Bus, BusConfig
-    from cellrt.dryrun import DryRunOptions, _free_endpoint, _summary, prepare
+    from cellrt.dryrun import (
+        DryRunOptions,
+        _free_endpoint,
+        _summary,
+        check_recorder,
+        drive,
+        prepare,
+        stop_cell,
+    )
     from cellrt.launch import ProcessGroup
     from cellrt.recorder import default_log_path
     from cellrt.runtime import Runtime
@@ -110,22 +117,14 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
                 f"the Vicon at {cell.vicon.host}")
             _wait_for_drivers(group, endpoint, cell_id, connect_s + 15.0)
             say(f"devices connected; recording to {log_path}")
-            with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
-                rt = Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say,
-                             cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)})
-                say(f"job {rt.job_id}: {plan.job.name}, adaptation {'on' if rt.adapt else 'off'}")
-                try:
-                    result = rt.run()
-                except KeyboardInterrupt:
-                    result = rt.result
-                    say("interrupted: arm stopped, closing the log")
-                time.sleep(0.3)  # let the last records reach the recorder
+            result = drive(
+                endpoint, cell_id, say,
+                lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say,
+                                    cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)}),
+            )
         finally:
-            group.stop(list(topics.DRIVERS))  # drivers first: they stop their devices while the bus is up
-            group.stop(["recorder"], grace_s=20.0)
-            group.stop()
-    if recorder.proc.returncode not in (0, None):
-        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); its output is in {child_logs}")
+            stop_cell(group)
+    check_recorder(recorder, log_path, child_logs)
     if result is None:
         return 1
     _summary(result, log_path, time.monotonic() - t_start)

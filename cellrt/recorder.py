@@ -42,6 +42,10 @@ PART_SUFFIX = ".part"
 _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description": "a payload of unknown type"})
 
 
+# Types that get a Foxglove view (cellrt.export.FoxgloveMapper) or attach the twin (JobMetadata).
+_FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata"})
+
+
 def part_path(path: Path) -> Path:
     return path.with_name(path.name + PART_SUFFIX)
 
@@ -249,13 +253,15 @@ class Recorder:
 
     def _foxglove_extras(self, r: Received) -> None:
         """foxglove.Log / foxglove.SceneUpdate channels beside the bus channels, and the twin file attached."""
+        if r.type_name not in _FOXGLOVE_TYPES:  # the hot path: most samples have no Foxglove view
+            return
         try:
             from cellrt import export
 
             mapper = getattr(self, "_fox_mapper", None)
             if mapper is None:
                 mapper = self._fox_mapper = export.FoxgloveMapper()
-            type_name = r.type_name or self._type_of(r.key)
+            type_name = r.type_name
             if type_name == "JobMetadata" and not getattr(self, "_twin_attached", False):
                 self._twin_attached = export.attach_twin(self.sink, r.payload)
             for fm in mapper.map(r.key, type_name, r.payload, r.recv_ns):
@@ -307,10 +313,11 @@ def _stamp(r: Received) -> int:
     if i < 0:
         return r.recv_ns
     j = i + len(b'"stamp_ns":')
-    k = j
-    while k < len(head) and 48 <= head[k] <= 57:
-        k += 1
-    return int(head[j:k]) if k > j else r.recv_ns
+    k = head.find(b",", j)
+    try:
+        return int(head[j:k] if k > j else head[j:].rstrip(b"}"))
+    except ValueError:  # not a stamp we wrote: the arrival time will do
+        return r.recv_ns
 
 
 def default_log_path(name: str, log_dir: str | Path = "logs") -> Path:

@@ -43,6 +43,7 @@ from drivers.safety import toolpath_problem
 log = logging.getLogger("cellrt.runtime")
 
 REQUIRED_NODES = (*topics.DRIVERS, topics.RECORDER)
+DEVICE_GRACE_S = 0.25
 
 
 @dataclass
@@ -399,13 +400,13 @@ class Runtime(CycleModel):
         is where the log says it is (or where the interrupted toolpath must have put it)."""
         self.progress(f"resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
         self.rehome()  # type: ignore[attr-defined]
-        self.arm.home(timeout_s=self._timeout("home"))
+        self.arm.home(timeout_s=self._device_timeout("home"))
         self._check()
         self.homed()  # type: ignore[attr-defined]
-        self.gripper.grip(END_BOTH, timeout_s=self._timeout("grip"))
+        self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
         self._check()
         self.regripped()  # type: ignore[attr-defined]
-        self.gripper.release(END_FREE, timeout_s=self._timeout("release"))
+        self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
         self._check()
         self.released()  # type: ignore[attr-defined]
         last = self.x
@@ -438,6 +439,11 @@ class Runtime(CycleModel):
             # The strip as it is now is the state to plan from; the cycle count stays.
             self.captured_initial()  # type: ignore[attr-defined]
 
+    def _device_timeout(self, state: str) -> float:
+        """A device call's deadline: a little past its state's own timeout, so that when a state runs
+        out of time the fault says so (the state timer fires first), not "no reply from the arm"."""
+        return self._timeout(state) + DEVICE_GRACE_S
+
     def _timeout(self, state: str) -> float:
         return self.plan.state_timeouts()[state]
 
@@ -455,7 +461,7 @@ class Runtime(CycleModel):
         self._check()
 
     def _capture(self) -> None:
-        t = self._timeout("capture")
+        t = self._device_timeout("capture")
         snap = self.vicon.capture(self.plan.motion.capture_frames, timeout_s=t)
         self._check()
         self._measured(snap)
@@ -526,21 +532,21 @@ class Runtime(CycleModel):
 
     def _motion(self) -> None:
         tp = self._tp
-        self.arm.home(timeout_s=self._timeout("home"))
+        self.arm.home(timeout_s=self._device_timeout("home"))
         self._check()
         self.homed()  # type: ignore[attr-defined]
-        self.gripper.grip(END_BOTH, timeout_s=self._timeout("grip"))
+        self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
         self._check()
         self.gripped()  # type: ignore[attr-defined]
         self.bus.publish(topics.ARM_TOOLPATH, tp)
         limit = self.plan.motion.force_limit_n
-        self.arm.run_toolpath(tp, self._timeout("stream"), limit, "forward")
+        self.arm.run_toolpath(tp, self._device_timeout("stream"), limit, "forward")
         self._check()
         self.streamed()  # type: ignore[attr-defined]
-        self.arm.run_toolpath(tp, self._timeout("return"), limit, "return")
+        self.arm.run_toolpath(tp, self._device_timeout("return"), limit, "return")
         self._check()
         self.returned()  # type: ignore[attr-defined]
-        self.gripper.release(END_FREE, timeout_s=self._timeout("release"))
+        self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
         self._check()
         self.released()  # type: ignore[attr-defined]
 

@@ -133,7 +133,9 @@ def test_dropped_connection_is_a_fault_and_never_a_hang(arm):
         backend.run_toolpath(command(toolpath(-20.0)))
     assert time.monotonic() - t0 < 5.0
     assert faults.event.wait(2.0)
-    assert faults.items[0][1].cause == "connection"
+    # A dropped link shows first either as the socket closing or as the state going silent
+    # (whichever the monitor sees first); both are this fault.
+    assert faults.items[0][1].cause in ("connection", "hung"), faults.items[0][1]
     assert backend.stop_count >= 1
     t0 = time.monotonic()
     with pytest.raises(ActionError, match="cannot reach the UR controller"):

@@ -53,6 +53,8 @@ from typing import Any
 
 import numpy as np
 
+from fakes.wire import accept_loop, recv_exact, serve_control_lines
+
 log = logging.getLogger("cellrt.fake.ur")
 
 RTDE_PORT = 30004
@@ -268,13 +270,7 @@ class Controller:
         threading.Thread(target=self._accept, args=(s, handler), name=f"accept-{port}", daemon=True).start()
 
     def _accept(self, s: socket.socket, handler: Any) -> None:
-        while not self.stop.is_set():
-            try:
-                c, peer = s.accept()
-            except OSError:
-                return
-            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            threading.Thread(target=handler, args=(c, peer), daemon=True).start()
+        accept_loop(s, self.stop, handler)
 
     def close(self) -> None:
         self.stop.set()
@@ -300,11 +296,11 @@ class Controller:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
         try:
             while conn.alive and not self.stop.is_set():
-                head = _recv_exact(sock, 3)
+                head = recv_exact(sock, 3)
                 if head is None:
                     break
                 size, cmd = struct.unpack(">HB", head)
-                body = _recv_exact(sock, size - 3) if size > 3 else b""
+                body = recv_exact(sock, size - 3) if size > 3 else b""
                 if body is None:
                     break
                 if self.silent or self.frozen:
@@ -711,13 +707,7 @@ class Controller:
         return f"could not understand: '{cmd}'"
 
     def _control_client(self, sock: socket.socket, peer: Any) -> None:
-        with sock, sock.makefile("rwb", buffering=0) as f:
-            for raw in f:
-                try:
-                    reply = self.control(raw.decode().strip())
-                except Exception as e:
-                    reply = f"error {e}"
-                f.write((reply + "\n").encode())
+        serve_control_lines(sock, self.control)
 
     def control(self, line: str) -> str:
         word, _, arg = line.partition(" ")
@@ -760,17 +750,6 @@ class Controller:
         return "ok"
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
-    buf = bytearray()
-    while len(buf) < n:
-        try:
-            chunk = sock.recv(n - len(buf))
-        except OSError:
-            return None
-        if not chunk:
-            return None
-        buf += chunk
-    return bytes(buf)
 
 
 def _flatten(values: list[Any]) -> list[Any]:

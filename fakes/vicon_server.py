@@ -34,6 +34,8 @@ import threading
 import time
 from typing import Any
 
+from fakes.wire import accept_loop, recv_exact, serve_control_lines
+
 log = logging.getLogger("cellrt.fake.vicon")
 
 PORT = 801
@@ -137,13 +139,7 @@ class ViconServer:
             c.close()
 
     def _accept(self, s: socket.socket, handler: Any) -> None:
-        while not self.stop.is_set():
-            try:
-                c, _ = s.accept()
-            except OSError:
-                return
-            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            threading.Thread(target=handler, args=(c,), daemon=True).start()
+        accept_loop(s, self.stop, lambda conn, _peer: handler(conn))
 
     # the camera --------------------------------------------------------------------------------
 
@@ -190,11 +186,11 @@ class ViconServer:
         try:
             client.send(object_enums())
             while client.alive and not self.stop.is_set():
-                head = _recv_exact(sock, 8)
+                head = recv_exact(sock, 8)
                 if head is None:
                     return
                 enum, length = struct.unpack("<II", head)
-                body = _recv_exact(sock, length) if length else b""
+                body = recv_exact(sock, length) if length else b""
                 if body is None or enum != OBJECTS:
                     return
                 self._requests(client, body)
@@ -223,13 +219,7 @@ class ViconServer:
                 client.want_next = True
 
     def _control_client(self, sock: socket.socket) -> None:
-        with sock, sock.makefile("rwb", buffering=0) as f:
-            for raw in f:
-                try:
-                    reply = self.control(raw.decode().strip())
-                except Exception as e:
-                    reply = f"error {e}"
-                f.write((reply + "\n").encode())
+        serve_control_lines(sock, self.control)
 
     def control(self, line: str) -> str:
         word, _, arg = line.partition(" ")
@@ -256,17 +246,6 @@ class ViconServer:
         return "ok"
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
-    buf = bytearray()
-    while len(buf) < n:
-        try:
-            chunk = sock.recv(n - len(buf))
-        except OSError:
-            return None
-        if not chunk:
-            return None
-        buf += chunk
-    return bytes(buf)
 
 
 class WorldSource:

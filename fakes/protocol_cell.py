@@ -144,7 +144,10 @@ def start_fakes(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float =
     work.mkdir(parents=True, exist_ok=True)
     feed = FAST_FEED_MM_S if cfg.speed <= 0 else NOMINAL_FEED_MM_S * cfg.speed
     cell_path = work / "cell.toml"
-    cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, **cfg.arm_options))
+    # The fake controller is a Python process sharing two cores with a whole cell, not a real-time
+    # controller: the cell file's 0.25 s frozen-stream bound would fault whole jobs on a busy machine.
+    arm = {"stale_state_s": 1.0, **cfg.arm_options}
+    cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, **arm))
     common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id]
     group.start("plant", ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed",
                           str(cfg.seed), "--coupon", str(cfg.coupon),

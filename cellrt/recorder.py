@@ -29,6 +29,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -184,10 +185,8 @@ class Recorder:
     def _handle_special(self, r: Received) -> None:
         """Job metadata and completed cycles also become MCAP metadata records (and attachments)."""
         if r.type_name == "JobMetadata":
-            try:
-                job = m.decode(r.payload, m.JobMetadata, where=r.key)
-            except Exception as e:
-                log.error("bad job metadata on %s: %s", r.key, e)
+            job = _decoded(r, m.JobMetadata)
+            if job is None:
                 return
             # mcap writes metadata straight to the file, ahead of the chunk still open: close that
             # chunk first so the file order is the order things happened.
@@ -211,10 +210,8 @@ class Recorder:
             if job.cell_file:
                 self.sink.add_attachment("cell.toml", job.cell_file.encode(), "application/toml")
         elif r.type_name == "CycleRecord":
-            try:
-                rec = m.decode(r.payload, m.CycleRecord, where=r.key)
-            except Exception as e:
-                log.error("bad cycle record on %s: %s", r.key, e)
+            rec = _decoded(r, m.CycleRecord)
+            if rec is None:
                 return
             # Flush first (the cycle's messages precede its record on disk), then the record itself
             # goes straight to the file: a finished cycle is on disk before the next motion.
@@ -304,6 +301,15 @@ class Recorder:
         if c.dropped:
             log.error("recorder dropped %d of %d samples", c.dropped, c.received)
         return self.sink.close()
+
+
+def _decoded(r: Received, cls: type[m.Message]) -> Any:
+    """The typed message, or None (logged) when it is malformed: its bytes are in the log regardless."""
+    try:
+        return m.decode(r.payload, cls, where=r.key)
+    except Exception as e:
+        log.error("bad %s on %s: %s", cls.__name__, r.key, e)
+        return None
 
 
 def _stamp(r: Received) -> int:

@@ -34,8 +34,8 @@ from typing import Any
 
 import zenoh
 
+from cellrt import cpu_latency, topics
 from cellrt import messages as m
-from cellrt import topics
 from cellrt.errors import BadInput, BusError
 
 log = logging.getLogger("cellrt.bus")
@@ -49,6 +49,14 @@ _open_sessions: weakref.WeakSet[Bus] = weakref.WeakSet()
 
 def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV, DEFAULT_ENDPOINT)
+
+
+def default_wake_latency() -> int | None:
+    try:
+        return cpu_latency.default_request()
+    except ValueError as e:
+        where, _, what = str(e).partition(": ")
+        raise BadInput(where, what) from None
 
 
 @dataclass
@@ -67,6 +75,9 @@ class BusConfig:
     lease_ms: int = 1000
     connect_timeout_ms: int = 3000
     zenoh: dict[str, Any] = field(default_factory=dict)
+    # The CPU wake-up latency (us) requested while the session is open; None asks for nothing
+    # (cellrt/cpu_latency.py says why a bus round trip depends on it).
+    wake_latency_us: int | None = field(default_factory=default_wake_latency)
     source: str = ""  # the cell file this came from: every error about it names the file
 
     @classmethod
@@ -105,7 +116,16 @@ class BusConfig:
     ) -> BusConfig:
         if not isinstance(raw, dict):
             raise BadInput(where, "expected an object at the top level")
-        known = {"router", "listen", "lease_ms", "connect_timeout_ms", "zenoh", "zenoh_router", "zenoh_client"}
+        known = {
+            "router",
+            "listen",
+            "lease_ms",
+            "connect_timeout_ms",
+            "cpu_wake_latency_us",
+            "zenoh",
+            "zenoh_router",
+            "zenoh_client",
+        }
         unknown = sorted(set(raw) - known)
         if unknown:
             raise BadInput(where, f"unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
@@ -124,6 +144,11 @@ class BusConfig:
             v = raw.get(key, 1000 if key == "lease_ms" else 3000)
             if not isinstance(v, int) or isinstance(v, bool) or not 100 <= v <= 60_000:
                 raise BadInput(f"{where}: {key}", f"expected an integer from 100 to 60000 (ms), got {v!r}")
+        wake = raw["cpu_wake_latency_us"] if "cpu_wake_latency_us" in raw else default_wake_latency()
+        if wake is not None and (not isinstance(wake, int) or isinstance(wake, bool) or not 0 <= wake <= 10_000):
+            raise BadInput(
+                f"{where}: cpu_wake_latency_us", f"expected an integer from 0 to 10000 (us) or null, got {wake!r}"
+            )
         # `zenoh` applies to every role; `zenoh_router` / `zenoh_client` only to that role (the
         # router's access_control must not be applied by the nodes, nor their certificates by it).
         extra: dict[str, Any] = {}
@@ -137,6 +162,7 @@ class BusConfig:
             lease_ms=raw.get("lease_ms", 1000),
             connect_timeout_ms=raw.get("connect_timeout_ms", 3000),
             zenoh=extra,
+            wake_latency_us=wake,
             source=where,
         )
         if role == "router":
@@ -232,6 +258,7 @@ class Bus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._lock = threading.Lock()
+        self._wake: int | None = None
         self.decode_errors = 0
 
     # --- lifecycle ---------------------------------------------------------------
@@ -243,6 +270,8 @@ class Bus:
             first = str(e).split(" at ")[0]
             where = ", ".join(self.config.connect or self.config.listen)
             raise BusError(f"cannot open the bus ({self.config.mode} at {where}): {first}") from None
+        self._wake = self.config.wake_latency_us
+        cpu_latency.acquire(self._wake)
         _open_sessions.add(self)
         return self
 
@@ -253,6 +282,7 @@ class Bus:
             self._publishers.clear()
         if session is None:
             return
+        cpu_latency.release(self._wake)
         for obj in reversed(declared):
             try:
                 obj.undeclare()

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from cellrt import __version__, geometry, topics
+from cellrt import __version__, cpu_latency, geometry, topics
 from cellrt import messages as m
 from cellrt.bus import Bus, LivenessWatch
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
@@ -359,7 +359,9 @@ class Runtime(CycleModel):
                 twin_hash=self.twin_hash,
                 twin_path=str(self.plan.twin_path.resolve()),
                 adapt=self.adapt,
-                options=self.options,
+                # Whether this host kept its CPUs awake for the bus (cellrt/cpu_latency.py): a
+                # slow command round trip in the log is explained by it.
+                options=dict(self.options, cpu_wake_latency_us=_wake_request()),
                 resumed_from=str(self.resume_point.log) if self.resume_point is not None else "",
             ),
         )
@@ -597,6 +599,11 @@ class Runtime(CycleModel):
                 predicted_mm=predicted, max_error_mm=err, rls_updated=updated, solve_ms=rec.solve_ms,
             ),
         )
+
+
+def _wake_request() -> int | str:
+    held = cpu_latency.held()
+    return "none" if held is None else held
 
 
 class _Aborted(Exception):

@@ -3,6 +3,10 @@
 Raw payloads (no message encoding), ping-pong: the echo process republishes
 what it hears. The figure is what one command/reply costs the runtime on this
 machine's loopback, before any JSON.
+
+Baselines in the same run: the same 100 B round trip with no CPU wake-latency
+request (cellrt/cpu_latency.py: what the nodes hold by default), and one hop
+with no router between the two processes.
 """
 
 from __future__ import annotations
@@ -11,10 +15,12 @@ import sys
 import threading
 import time
 
+from cellrt import cpu_latency
 from cellrt.benchmarks import procs
 from cellrt.bus import Bus, BusConfig
 
 CELL = "bench"
+NO_REQUEST = {cpu_latency.ENV: "off"}
 
 
 def _echo(ep: str) -> None:
@@ -50,32 +56,51 @@ def _rtt(bus: Bus, size: int, n: int) -> list[float]:
     return out
 
 
-def run(report) -> dict[str, float]:
-    with procs.router() as ep:
-        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep)
+def _through_router(report, sizes: list[tuple[str, int, int]], env: dict[str, str] | None) -> dict[str, list]:
+    """Round trips pinger -> router -> echo -> router -> pinger, all three processes asking for
+    the wake-latency request or (env=NO_REQUEST) none of them."""
+    out: dict[str, list] = {}
+    with procs.router(env) as ep:
+        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep, env=env)
         with procs.children(echo):
             if echo.stdout.readline().strip() != b"ready":
                 raise RuntimeError("echo peer did not start")
-            with Bus(BusConfig.client(ep), CELL, "pinger") as bus:
-                report("bus: 100 B round trips")
-                small = _rtt(bus, 100, 3000)
-                report("bus: 20 kB round trips")
-                large = _rtt(bus, 20_000, 1000)
-        # Baseline in the same run: one hop, the pinger itself hosts the router.
-        ep2 = procs.free_endpoint()
-        with Bus(BusConfig.router(ep2), CELL, "pinger") as bus:
-            echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep2)
-            with procs.children(echo):
-                if echo.stdout.readline().strip() != b"ready":
-                    raise RuntimeError("echo peer did not start")
-                report("bus: 100 B round trips, direct link")
-                direct = _rtt(bus, 100, 3000)
+            cfg = BusConfig.client(ep)
+            if env:
+                cfg.wake_latency_us = None
+            with Bus(cfg, CELL, "pinger") as bus:
+                for label, size, n in sizes:
+                    report(f"bus: {label} round trips")
+                    out[label] = _rtt(bus, size, n)
+    return out
+
+
+def run(report) -> dict[str, float]:
+    # The baseline first, while no process of this run holds a request (the kernel honours the
+    # strictest holder on the machine: another cell process running now would blur it).
+    free = _through_router(report, [("100 B, no wake-latency request", 100, 3000)], NO_REQUEST)
+    held = _through_router(report, [("100 B", 100, 3000), ("20 kB", 20_000, 1000)], None)
+    # One hop: the pinger itself hosts the router.
+    ep2 = procs.free_endpoint()
+    with Bus(BusConfig.router(ep2), CELL, "pinger") as bus:
+        request = cpu_latency.held()
+        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep2)
+        with procs.children(echo):
+            if echo.stdout.readline().strip() != b"ready":
+                raise RuntimeError("echo peer did not start")
+            report("bus: 100 B round trips, direct link")
+            direct = _rtt(bus, 100, 3000)
+    small, large = held["100 B"], held["20 kB"]
+    base = free["100 B, no wake-latency request"]
     return {
-        "rtt_100B_direct_p50_us": procs.percentile(direct, 50),
         "rtt_100B_p50_us": procs.percentile(small, 50),
         "rtt_100B_p99_us": procs.percentile(small, 99),
         "rtt_20kB_p50_us": procs.percentile(large, 50),
         "rtt_20kB_p99_us": procs.percentile(large, 99),
+        "rtt_100B_no_wake_request_p50_us": procs.percentile(base, 50),
+        "wake_request_speedup_x": procs.percentile(base, 50) / procs.percentile(small, 50),
+        "wake_request_held": int(request is not None),
+        "rtt_100B_direct_p50_us": procs.percentile(direct, 50),
     }
 
 

@@ -18,13 +18,13 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def spawn(*args: str) -> subprocess.Popen:
+def spawn(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
     )
 
 
@@ -53,9 +53,9 @@ def wait_listening(ep: str, timeout: float = 10.0) -> None:
 
 
 @contextlib.contextmanager
-def router() -> Iterator[str]:
+def router(env: dict[str, str] | None = None) -> Iterator[str]:
     ep = free_endpoint()
-    p = spawn("-m", "cellrt.cli", "router", "--bus", ep)
+    p = spawn("-m", "cellrt.cli", "router", "--bus", ep, env=env)
     try:
         wait_listening(ep)
         yield ep

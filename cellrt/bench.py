@@ -50,7 +50,8 @@ def run(names: list[str], report: Callable[[str], None]) -> dict[str, dict[str, 
         t0 = time.perf_counter()
         module, _, func = BENCHMARKS[name].partition(":")
         figures = getattr(importlib.import_module(module), func or "run")(report)
-        results[name] = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in figures.items()}
+        # Seven significant digits, not decimals: a figure of 8e-15 (max_abs_du) must not print as 0.
+        results[name] = {k: (float(f"{v:.7g}") if isinstance(v, float) else v) for k, v in figures.items()}
         report(f"bench {name}: done in {time.perf_counter() - t0:.1f} s")
     return results
 

@@ -48,13 +48,21 @@ Gamma_k' Q Gamma_k is the leading k x k block of Ms' Q Ms (Ms = [M_0 ... M_{N-1}
 order reversed, so H needs only two Gram products Ms' Q Ms and Ms' Q_N Ms (N m x N m); g needs
 Ms' [Q (f_1 - z_r), ..., Q_N (f_N - z_r)] (N m x N). Q, Q_N, R are diagonal.
 
-OSQP solves min 1/2 W' P W + q' W with P = 2H (dense, stored as its full upper triangle so the
-sparsity pattern never changes), q = 2g, and the constraint rows of each move mapped through E
-(block diagonal, constant). When RLS changes B, only M, H change: ``set_b`` recomputes them and
-calls ``update(Px=...)``; when z_0 or z_r change, only q changes; the change bound moves l and u.
-Each solve is warm-started from the previous plan shifted by one move.
+The QP is min 1/2 W' P W + q' W with P = 2H, q = 2g, and the constraint rows of each move mapped
+through E (block diagonal, constant). When RLS changes B, only M, H change: ``set_b`` recomputes
+them; when z_0 or z_r change, only q changes; the change bound moves the bounds.
 
-Exactness without a tight ADMM tolerance: OSQP's polish solves the KKT system of the active set
+Solvers. The condensed QP is small and dense (24 variables, 144 rows at paper size): the case
+active-set methods are made for. The default, DAQP (a dual active-set solver), solves it exactly
+(the KKT system of the optimal active set) in about 10-30 iterations, warm-started from the
+previous plan's multipliers shifted by one move. Its answer is used only when `kkt_residual`
+verifies it; otherwise (iteration limit, cycling, an infeasible problem, a failed check) the same
+solve goes on OSQP, which also leads to the diagnosis below, and `MpcResult.fallback` says why.
+`solver="osqp"` (plan: `[mpc] solver = "osqp"`) uses OSQP alone, the paper's solver. On OSQP, P is
+stored as its full upper triangle so the sparsity pattern never changes (``update(Px=...)`` after
+set_b), and each solve is warm-started from the previous plan shifted by one move.
+
+Exactness on OSQP without a tight ADMM tolerance: OSQP's polish solves the KKT system of the active set
 that ADMM suggests, which is exact once that set is right. Each solve runs ADMM to a loose tolerance,
 polishes, and checks the KKT conditions itself (`kkt_residual`; sufficient for optimality of a
 convex QP); only when they fail does ADMM go on, from where it stopped, to the next tolerance of
@@ -77,17 +85,21 @@ the benchmark's baseline.
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
 from cellrt.errors import BadInput, CellrtError
 from cellrt.twin import chebyshev
+
+log = logging.getLogger("cellrt.mpc")
 
 PAPER_REDUCED_WEIGHTS = (20.0, 10.0, 10.0, 1.0)
 PAPER_HORIZON = 6
@@ -193,11 +205,13 @@ class MpcResult:
     objective: float  # the paper's J, including the constant z_0 term
     status: str
     iterations: int
-    solve_ms: float  # wall time of the whole solve call (building q, bounds, OSQP, polish)
-    osqp_ms: float = 0.0  # OSQP's own run time, all stages
+    solve_ms: float  # wall time of the whole solve call (building q, bounds, the solver, checks)
+    solver_ms: float = 0.0  # the QP solver's own run time (OSQP: all stages)
     polished: bool = False  # OSQP's polish succeeded (on the last stage run)
-    stages: int = 1  # ADMM tolerance stages used (condensed form)
+    stages: int = 1  # ADMM tolerance stages used (condensed form on OSQP)
     kkt_residual: float = float("nan")  # relative KKT violation of the answer (condensed form)
+    solver: str = "osqp"  # the solver that gave this answer
+    fallback: str = ""  # why the production solver's answer was not used (then OSQP's is)
 
     @property
     def first_coeffs_mm(self) -> np.ndarray:
@@ -357,6 +371,7 @@ class _Problem:
             g.insert(0, np.eye(self.p))
             lo.insert(0, np.tile(self.c_min, (self.n, 1)))
             hi.insert(0, np.tile(self.c_max, (self.n, 1)))
+        self._hi_move0 = hi_pts[0].copy()  # a move's upper point bounds, g2 included
         self.row_g = np.vstack(g)  # (m_move, p)
         self.m_move = self.row_g.shape[0]
         self._pt0 = self.p if self.has_box else 0  # where the point rows start within a move
@@ -384,8 +399,12 @@ class _Problem:
         if z_prev is None:
             return False
         assert self.max_change is not None
-        lo, hi = self.point_bounds(z_prev)
-        return bool((lo[0] > hi[0]).any() or abs(z_prev[0]) > self.max_change[0])
+        if abs(z_prev[0]) > self.max_change[0]:
+            return True
+        # Move 0's point bounds as point_bounds() makes them, for that move only (it runs every solve).
+        hi = self._hi_move0
+        return bool(((z_prev - self.max_change > hi) | (z_prev + self.max_change < self.z_min)
+                     | (self.z_min > hi)).any())
 
     # -- diagnosis -----------------------------------------------------------------------------------
 
@@ -521,10 +540,16 @@ class _Problem:
         coeffs: np.ndarray,
         z_pred: np.ndarray,
         z_ref: np.ndarray,
-        info: Any,
         t0: float,
+        *,
+        status: str,
+        iterations: int,
+        solver_ms: float,
+        polished: bool = False,
         stages: int = 1,
         kkt_residual: float = float("nan"),
+        solver: str = "osqp",
+        fallback: str = "",
     ) -> MpcResult:
         u_model = coeffs / self.u_scale
         y_pred = None if self.c_out is None else z_pred @ self.c_out.T + self.c0_out
@@ -535,14 +560,22 @@ class _Problem:
             z_pred=z_pred,
             y_pred=y_pred,
             objective=self.objective(z_pred, u_model, z_ref),
-            status=str(info.status),
-            iterations=int(info.iter),
+            status=status,
+            iterations=iterations,
             solve_ms=(time.perf_counter() - t0) * 1e3,
-            osqp_ms=float(info.run_time) * 1e3,
-            polished=int(info.status_polish) == 1,
+            solver_ms=solver_ms,
+            polished=polished,
             stages=stages,
             kkt_residual=kkt_residual,
+            solver=solver,
+            fallback=fallback,
         )
+
+    def osqp_result(self, coeffs: np.ndarray, z_pred: np.ndarray, z_ref: np.ndarray, info: Any, t0: float,
+                    stages: int = 1, kkt_residual: float = float("nan"), fallback: str = "") -> MpcResult:
+        return self.result(coeffs, z_pred, z_ref, t0, status=str(info.status), iterations=int(info.iter),
+                           solver_ms=float(info.run_time) * 1e3, polished=int(info.status_polish) == 1,
+                           stages=stages, kkt_residual=kkt_residual, fallback=fallback)
 
 
 _INFEASIBLE = {
@@ -575,15 +608,30 @@ def _upper_pattern(n: int) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
 DEFAULT_EPS_STAGES: tuple[float, ...] = (1e-3, 1e-5, 1e-8)
 KKT_TOL = 1e-9  # relative; polish reaches ~1e-14 when the active set is right
 
+# The condensed QP's production solver. The condensed QP is small and dense (24 variables, 144
+# rows at paper size), the case active-set methods are made for: DAQP (a dual active-set solver)
+# solves the benchmark problem exactly in about 30 iterations and 0.06 ms, where OSQP's ADMM needs
+# about 150-200 iterations just to find the active set for its polish (the 19 envelope rows of a
+# move are nearly parallel in 4 dimensions, a degenerate vertex for ADMM), and 2600-10000 on the
+# real twin. OSQP stays: the paper's sparse form runs on it, `solver="osqp"` runs the condensed
+# form on it, and it takes over whenever DAQP's answer is not a verified optimum.
+SOLVERS = ("daqp", "osqp")
+DEFAULT_SOLVER = "daqp"
+# primal_tol: constraint violation allowed (mm, on rows of size ~1); the KKT check then proves it.
+DEFAULT_DAQP: dict[str, Any] = {"primal_tol": 1e-9, "iter_limit": 1000}
+_DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
+                -4: "iteration limit", -5: "nonconvex", -6: "initial working set overdetermined"}
+
 
 class CondensedMpc(_Problem):
-    """The production MPC: states eliminated, N (p-1) variables, OSQP set up once.
+    """The production MPC: states eliminated, N (p-1) variables, DAQP in front of OSQP (set up once).
 
     Args (units): A (d_z x d_z), B (d_z x p) of the twin, acting on u~ = coeffs_mm / u_scale;
     horizon N; limits in mm (`MpcLimits`); weights (`MpcWeights`, default the paper's);
     u_scale (p,) mm per model unit (default ones); c_out (n_out x d_z), c0_out (n_out,) mm for the
-    reported physical predictions y = c_out z + c0_out; osqp_settings override `DEFAULT_OSQP`;
-    eps_stages: the ADMM tolerances tried in turn (see `DEFAULT_EPS_STAGES`).
+    reported physical predictions y = c_out z + c0_out; solver: "daqp" (default) or "osqp" (see
+    `DEFAULT_SOLVER`); daqp_settings override `DEFAULT_DAQP`; osqp_settings override `DEFAULT_OSQP`;
+    eps_stages: the ADMM tolerances OSQP tries in turn (see `DEFAULT_EPS_STAGES`).
     """
 
     def __init__(
@@ -591,10 +639,16 @@ class CondensedMpc(_Problem):
         a: np.ndarray,
         b: np.ndarray,
         *,
+        solver: str = DEFAULT_SOLVER,
+        daqp_settings: Mapping[str, Any] | None = None,
         eps_stages: tuple[float, ...] = DEFAULT_EPS_STAGES,
         **kwargs: Any,
     ) -> None:
         super().__init__(a, b, **kwargs)
+        if solver not in SOLVERS:
+            raise BadInput("mpc.solver", f"expected one of {', '.join(SOLVERS)}, got {solver!r}")
+        self.solver = solver
+        self.daqp_settings = {**DEFAULT_DAQP, **dict(daqp_settings or {})}
         if not eps_stages or any(not (0 < e < 1) for e in eps_stages):
             raise BadInput("mpc.eps_stages", f"expected tolerances in (0, 1), got {eps_stages!r}")
         self.eps_stages = tuple(float(e) for e in eps_stages)
@@ -609,7 +663,8 @@ class CondensedMpc(_Problem):
         self._condense()
 
         # Constraint rows of all moves on W (block diagonal, constant: B does not enter).
-        self._c_dense = np.kron(np.eye(self.n), self.row_g @ self.e)
+        self._c_dense = np.ascontiguousarray(np.kron(np.eye(self.n), self.row_g @ self.e))
+        self._sense = np.zeros(self._c_dense.shape[0], dtype=np.intc)
         a_qp = sp.csc_matrix(self._c_dense)
         self._solver = osqp.OSQP()
         p_mat = self._p_pattern.copy()
@@ -619,6 +674,7 @@ class CondensedMpc(_Problem):
                            **{**self.settings, "eps_abs": self.eps_stages[0], "eps_rel": self.eps_stages[0]})
         self._eps = self.eps_stages[0]
         self._bounds_default = True  # OSQP holds the bounds without the change bound
+        self._osqp_p_stale = False  # set_b changed P and OSQP has not been told yet
         self._x_prev: np.ndarray | None = None
         self._y_prev: np.ndarray | None = None
 
@@ -659,7 +715,7 @@ class CondensedMpc(_Problem):
             idx = self._rev[k - 1]
             h[: k * m, : k * m] += (gram if k < n else gram_n)[np.ix_(idx, idx)]
         self.h = 0.5 * (h + h.T)  # exact symmetry: OSQP reads only the upper triangle
-        self._p_dense = 2.0 * self.h
+        self._p_dense = np.ascontiguousarray(2.0 * self.h)
 
     def _px(self) -> np.ndarray:
         return np.ascontiguousarray(self._p_dense[self._p_rows, self._p_cols])
@@ -669,7 +725,10 @@ class CondensedMpc(_Problem):
         The constraint matrix does not depend on B; the warm start is kept."""
         self.b = _matrix(b, (self.d_z, self.p), "mpc.B")
         self._condense()
-        self._solver.update(Px=self._px())
+        if self.solver == "osqp":
+            self._solver.update(Px=self._px())
+        else:  # DAQP takes P at every solve; OSQP, the fallback, is told when it is needed
+            self._osqp_p_stale = True
 
     def free_response(self, z0: np.ndarray) -> np.ndarray:
         """F[k] = A^k z0 for k = 0..N, by N mat-vecs."""
@@ -708,8 +767,8 @@ class CondensedMpc(_Problem):
         """Plan N moves from the measured lift z0 toward z_ref = lift(target).
 
         z_prev_mm: the previous cycle's toolpath (20 points, mm), for the change bound (if the limits
-        have one; None on the first cycle). warm_start: start OSQP from the previous plan shifted by
-        one move (else from zero).
+        have one; None on the first cycle). warm_start: start the solver from the previous plan
+        shifted by one move (DAQP: its active set; OSQP: its iterate), else from nothing.
         Raises MpcInfeasible (constraints conflict) or MpcError (no convergence); never a fallback.
         """
         t0 = time.perf_counter()
@@ -720,6 +779,23 @@ class CondensedMpc(_Problem):
         free = self.free_response(z0)
         q = 2.0 * self.linear_term(free, z_ref)
         lo, hi = self.bounds(z_prev)
+        fallback = ""
+        if self.solver == "daqp":
+            answer = self._daqp_solve(q, lo, hi, warm_start)
+            if isinstance(answer, str):
+                fallback = answer
+                log.warning("MPC: %s; solving with OSQP instead", fallback)
+            else:
+                w, y, status, iterations, solver_ms, kkt = answer
+                self._x_prev = self._shift(w, self.m)
+                self._y_prev = self._shift(y, self.m_move)
+                coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
+                return self.result(coeffs, self.predict(w, free), z_ref, t0, status=status,
+                                   iterations=iterations, solver_ms=solver_ms, kkt_residual=kkt,
+                                   solver="daqp")
+        if self._osqp_p_stale:
+            self._solver.update(Px=self._px())
+            self._osqp_p_stale = False
         if z_prev is not None or not self._bounds_default:
             self._solver.update(q=q, l=lo, u=hi)
             self._bounds_default = z_prev is None
@@ -736,7 +812,31 @@ class CondensedMpc(_Problem):
         self._x_prev = self._shift(w, self.m)
         self._y_prev = self._shift(y, self.m_move)
         coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
-        return self.result(coeffs, self.predict(w, free), z_ref, info, t0, stages, kkt)
+        return self.osqp_result(coeffs, self.predict(w, free), z_ref, info, t0, stages, kkt, fallback)
+
+    def _daqp_solve(
+        self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, warm_start: bool
+    ) -> tuple[np.ndarray, np.ndarray, str, int, float, float] | str:
+        """The QP on DAQP: (w, multipliers, status, iterations, solver ms, KKT residual) when the
+        answer is a verified optimum, else why not (the caller then solves on OSQP, which also
+        diagnoses an infeasible problem). A warm start gives DAQP the shifted previous multipliers,
+        i.e. the previous plan's active set; the optimum is unique (P is positive definite), so a
+        warm and a cold start agree to rounding."""
+        dual = self._y_prev if warm_start and self._y_prev is not None else None
+        try:
+            x, _, flag, info = daqp.solve(self._p_dense, q, self._c_dense, hi.copy(), lo.copy(),
+                                          self._sense.copy(), dual_start=dual, **self.daqp_settings)
+        except Exception as e:  # DAQP's own errors (bad settings) must not reach the arm as a plan
+            return f"DAQP failed: {type(e).__name__}: {e}"
+        status = _DAQP_STATUS.get(int(flag), f"exit flag {flag}")
+        if int(flag) != 1:
+            return f"DAQP: {status} after {info['iterations']} iterations"
+        w, y = np.asarray(x, dtype=float), np.asarray(info["lam"], dtype=float)
+        kkt = self.kkt_residual(w, y, q, lo, hi)
+        if not kkt <= KKT_TOL:
+            return f"DAQP's answer fails the KKT check ({kkt:.1e} > {KKT_TOL:.0e})"
+        ms = (float(info["solve_time"]) + float(info["setup_time"])) * 1e3
+        return w, y, status, int(info["iterations"]), ms, kkt
 
     def _set_eps(self, eps: float) -> None:
         if eps != self._eps:
@@ -801,6 +901,7 @@ class CondensedMpc(_Problem):
 
 
 __all__ = [
+    "SOLVERS",
     "CondensedMpc",
     "MpcError",
     "MpcInfeasible",

@@ -107,7 +107,7 @@ class SparseMpc(_Problem):
         x = np.array(res.x, dtype=float)
         z_pred = np.vstack([z0, x[: self.nz].reshape(self.n, self.d_z)])
         coeffs = x[self.nz:].reshape(self.n, self.p) * self.u_scale
-        return self.result(coeffs, z_pred, z_ref, res.info, t0)
+        return self.osqp_result(coeffs, z_pred, z_ref, res.info, t0)
 
 
 __all__ = ["SparseMpc"]

@@ -67,6 +67,8 @@ class MpcSection(_S, kw_only=True):
     coeff_max_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [60.0] * 5)
     end_margin_mm: Annotated[float, Meta(ge=0)] = 0.5
     max_change_mm: PosFloat | None = None
+    # The condensed QP's solver: DAQP (active set, exact, the default) or OSQP (the paper's ADMM).
+    solver: Literal["daqp", "osqp"] = "daqp"
 
 
 class EnvelopeSection(_S, kw_only=True):

@@ -84,7 +84,8 @@ def make_mpc(plan: Plan, twin: Twin) -> CondensedMpc:
         end_margin_mm=mp.end_margin_mm,
         max_change_mm=mp.max_change_mm,
     )
-    return CondensedMpc(twin.A, twin.B, horizon=mp.horizon, limits=limits, weights=weights, u_scale=twin.u_scale)
+    return CondensedMpc(twin.A, twin.B, horizon=mp.horizon, limits=limits, weights=weights, u_scale=twin.u_scale,
+                        solver=mp.solver)
 
 
 def check_twin_fits(plan: Plan, twin: Twin, where: str) -> None:

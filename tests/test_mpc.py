@@ -9,7 +9,16 @@ from hypothesis import strategies as st
 from test_mpc_systems import dense_qp, random_system, stable
 
 from cellrt.errors import BadInput
-from cellrt.mpc import CondensedMpc, MpcError, MpcLimits, MpcWeights, paper_weights, reduction_matrix
+from cellrt.mpc import (
+    SOLVERS,
+    CondensedMpc,
+    MpcError,
+    MpcInfeasible,
+    MpcLimits,
+    MpcWeights,
+    paper_weights,
+    reduction_matrix,
+)
 from cellrt.mpc_sparse import SparseMpc
 from cellrt.twin import chebyshev
 
@@ -56,11 +65,13 @@ def test_paper_weights() -> None:
 # iterative method with its own failure modes; a new example must not fail a build at random).
 @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), d_z=st.integers(12, 40), horizon=st.integers(1, 6),
-       use_prev=st.booleans())
-def test_condensed_equals_sparse_equals_quadprog(seed: int, d_z: int, horizon: int, use_prev: bool) -> None:
+       use_prev=st.booleans(), solver=st.sampled_from(SOLVERS))
+def test_condensed_equals_sparse_equals_quadprog(seed: int, d_z: int, horizon: int, use_prev: bool,
+                                                  solver: str) -> None:
     s = random_system(seed, d_z, horizon)
     prev = s.z_prev if use_prev else None
-    rc = build(s).solve(s.z0, s.z_ref, z_prev_mm=prev)
+    rc = build(s, solver=solver).solve(s.z0, s.z_ref, z_prev_mm=prev)
+    assert rc.solver == solver and not rc.fallback
     rs = build(s, SparseMpc).solve(s.z0, s.z_ref, z_prev_mm=prev)
     coeffs_qp = dense_qp(s, use_prev)
     assert rc.status == "solved" and rs.status == "solved" and rs.polished
@@ -89,7 +100,7 @@ def test_an_optimum_with_no_active_row_is_exact_too() -> None:
     """OSQP skips polish when nothing is active; the controller then solves P x = -q itself."""
     s = random_system(9, 14, 3)
     wide = MpcLimits(z_min_mm=-1e4, z_max_mm=1e4, end_margin_mm=None)
-    ctl = CondensedMpc(s.a, s.b, horizon=3, limits=wide, u_scale=s.u_scale)
+    ctl = CondensedMpc(s.a, s.b, horizon=3, limits=wide, u_scale=s.u_scale, solver="osqp")
     res = ctl.solve(s.z0, 0.01 * s.z_ref)
     assert res.kkt_residual < 1e-12 and res.stages == 1
     sparse = SparseMpc(s.a, s.b, horizon=3, limits=wide, u_scale=s.u_scale, osqp_settings=ORACLE)
@@ -98,15 +109,16 @@ def test_an_optimum_with_no_active_row_is_exact_too() -> None:
 
 def test_h2_exact_even_at_a_loose_tolerance() -> None:
     s = random_system(11, 20, 6)
-    res = build(s, eps_stages=(1e-1,)).solve(s.z0, s.z_ref)
+    res = build(s, solver="osqp", eps_stages=(1e-1,)).solve(s.z0, s.z_ref)
     assert np.all(np.abs(res.toolpaths_mm[:, 0]) <= 1e-13 * np.abs(res.coeffs_mm).max())
 
 
-def test_predictions_are_the_model_rollout_and_c_out_maps_them() -> None:
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_predictions_are_the_model_rollout_and_c_out_maps_them(solver: str) -> None:
     s = random_system(5, 12, 4)
     rng = np.random.default_rng(0)
     c_out, c0 = rng.standard_normal((8, 12)), rng.standard_normal(8)
-    res = build(s, c_out=c_out, c0_out=c0).solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
+    res = build(s, c_out=c_out, c0_out=c0, solver=solver).solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
     assert res.z_pred.shape == (5, 12) and res.coeffs_mm.shape == (4, 5) and res.toolpaths_mm.shape == (4, 20)
     np.testing.assert_array_equal(res.z_pred[0], s.z0)
     for k in range(4):
@@ -117,7 +129,8 @@ def test_predictions_are_the_model_rollout_and_c_out_maps_them() -> None:
     j = sum(e[k] @ (s.weights.q * e[k]) + res.u_model[k] @ (s.weights.r * res.u_model[k]) for k in range(4))
     j += e[4] @ (s.weights.qn * e[4])
     assert res.objective == pytest.approx(j, rel=1e-12)
-    assert res.solve_ms > 0 and res.iterations > 0 and res.polished
+    assert res.solve_ms > res.solver_ms > 0 and res.iterations > 0 and res.solver == solver
+    assert res.polished == (solver == "osqp")  # DAQP's active-set answer needs no polish
 
 
 def test_u_scale_is_a_change_of_units_only() -> None:
@@ -133,9 +146,10 @@ def test_u_scale_is_a_change_of_units_only() -> None:
     np.testing.assert_allclose(r2.u_model * sc, r2.coeffs_mm)
 
 
-def test_set_b_recondenses_like_a_fresh_controller() -> None:
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_set_b_recondenses_like_a_fresh_controller(solver: str) -> None:
     s = random_system(21, 18, 6)
-    ctl = build(s)
+    ctl = build(s, solver=solver)
     ctl.solve(s.z0, s.z_ref)
     u = np.array([1.0, -0.5, 0.2, 0.3, -0.1])
     b2 = s.b + np.outer(np.random.default_rng(1).standard_normal(18) * 0.02, u)  # a rank-1 RLS-like change
@@ -148,13 +162,14 @@ def test_set_b_recondenses_like_a_fresh_controller() -> None:
     np.testing.assert_allclose(r_updated.coeffs_mm, r_sparse.coeffs_mm, atol=1e-6)
 
 
-def test_warm_and_cold_starts_agree() -> None:
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_warm_and_cold_starts_agree(solver: str) -> None:
     s = random_system(2, 16, 6)
-    ctl = build(s)
+    ctl = build(s, solver=solver)
     z = s.z0
     for _ in range(4):
         warm = ctl.solve(z, s.z_ref, z_prev_mm=s.z_prev)
-        cold = build(s).solve(z, s.z_ref, z_prev_mm=s.z_prev, warm_start=False)
+        cold = build(s, solver=solver).solve(z, s.z_ref, z_prev_mm=s.z_prev, warm_start=False)
         np.testing.assert_allclose(warm.coeffs_mm, cold.coeffs_mm, atol=1e-9)
         z = s.a @ z + s.b @ warm.u_model[0]
 
@@ -205,7 +220,7 @@ def test_one_solve_at_paper_size() -> None:
 
 def test_no_convergence_is_an_error_not_a_plan() -> None:
     s = random_system(4, 16, 6)
-    ctl = build(s, eps_stages=(1e-9,), osqp_settings={"max_iter": 3, "polishing": False})
+    ctl = build(s, solver="osqp", eps_stages=(1e-9,), osqp_settings={"max_iter": 3, "polishing": False})
     with pytest.raises(MpcError, match="did not converge") as err:
         ctl.solve(s.z0, s.z_ref)
     assert err.value.exit_code == 1 and err.value.status == "maximum iterations reached"
@@ -217,6 +232,7 @@ def test_no_convergence_is_an_error_not_a_plan() -> None:
         ({"a": np.ones((3, 4))}, "mpc.A"),
         ({"b": np.ones((5, 5))}, "mpc.B"),
         ({"horizon": 0}, "mpc.horizon"),
+        ({"solver": "cvxpy"}, "mpc.solver"),
         ({"u_scale": np.array([1.0, -1, 1, 1, 1])}, "mpc.u_scale"),
         ({"c_out": np.ones((8, 7))}, "mpc.C_out"),
         ({"limits": MpcLimits(z_min_mm=np.zeros(19))}, "mpc.limits.z_min_mm"),
@@ -238,3 +254,35 @@ def test_bad_state_vector() -> None:
         ctl.solve(np.ones(5), np.zeros(6))
     with pytest.raises(BadInput, match="mpc.z_ref"):
         ctl.solve(np.ones(6), np.full(6, np.nan))
+
+
+def test_a_daqp_failure_falls_back_to_osqp_with_the_reason() -> None:
+    """DAQP stopped by its iteration limit: OSQP gives the plan, and the result says why."""
+    s = random_system(6, 20, 6)
+    res = build(s, daqp_settings={"iter_limit": 1}).solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
+    assert res.solver == "osqp" and "iteration limit" in res.fallback
+    assert res.status == "solved" and res.kkt_residual < 1e-9
+    exact = build(s, solver="osqp").solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
+    np.testing.assert_allclose(res.coeffs_mm, exact.coeffs_mm, atol=1e-9)
+
+
+def test_the_fallback_sees_the_b_that_set_b_gave() -> None:
+    """With DAQP in front, set_b tells OSQP of the new P only when OSQP is needed: it must be told."""
+    s = random_system(22, 16, 5)
+    ctl = build(s, daqp_settings={"iter_limit": 1})
+    ctl.solve(s.z0, s.z_ref)
+    s.b = s.b * 1.3
+    ctl.set_b(s.b)
+    res = ctl.solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
+    assert res.solver == "osqp" and res.fallback
+    fresh = build(s, solver="osqp").solve(s.z0, s.z_ref, z_prev_mm=s.z_prev)
+    np.testing.assert_allclose(res.coeffs_mm, fresh.coeffs_mm, atol=1e-9)
+
+
+def test_an_infeasible_change_bound_is_diagnosed_with_daqp_in_front() -> None:
+    s = random_system(3, 12, 4)
+    ctl = build(s)  # DAQP
+    far = chebyshev.evaluate(np.array([-40.0, -40.0, 0, 0, 0]))  # ends at -80 mm: out of the change bound's reach
+    with pytest.raises(MpcInfeasible) as err:
+        ctl.solve(s.z0, s.z_ref, z_prev_mm=far)
+    assert err.value.exit_code == 2 and err.value.conflicts

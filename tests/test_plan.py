@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cellrt import plan as planlib
@@ -69,3 +70,21 @@ def test_dry_run_with_a_bad_plan_is_exit_2_and_starts_nothing(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and f"{bad}: job.max_cycles" in lines[0] and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_the_plan_picks_the_condensed_qp_solver(solver, tmp_path):
+    from cellrt.runtime import make_mpc
+    from cellrt.twin import twinfile
+
+    text = GOOD.replace("[mpc]\n", f'[mpc]\nsolver = "{solver}"\n', 1)
+    text = text.replace('"twins/default.twin.npz"', f'"{ROOT / "plans" / "twins" / "default.twin.npz"}"')
+    f = tmp_path / "x.toml"
+    f.write_text(text)
+    p = planlib.load(f)
+    twin = twinfile.load(p.twin_path)
+    mpc = make_mpc(p, twin)
+    assert mpc.solver == solver
+    z0 = twin.lift(np.zeros(8))
+    res = mpc.solve(z0, twin.lift(np.asarray(p.target.deflection_mm)), warm_start=False)
+    assert res.solver == solver and res.status == "solved" and res.kkt_residual < 1e-9

@@ -6,19 +6,25 @@ bound bind. The "plant" is the model with a weaker B (0.8 B, as the paper found 
 than identified) plus process noise, run as jobs of 6 cycles; each solve is the receding-horizon
 re-plan after a measured cycle, warm-started from the previous plan shifted by one move.
 
-Figures:
+Figures (production: the condensed QP on its default solver, DAQP; baseline in the same run: the
+same closed loops, same noise, on OSQP):
   condensed_solve_ms          median wall time of CondensedMpc.solve (free response, q, bounds,
-                              OSQP stages + polish, KKT check, predictions), 200 warm-started solves
-  condensed_osqp_ms           median of OSQP's own run time in those solves
-  condensed_iterations        median ADMM iterations in those solves
-  condensed_cold_solve_ms     median over 20 solves started from zero
-  recondense_ms               median of set_b (RLS changed B: A^j B, H, update(Px=...))
+                              the solver, KKT check, predictions), 200 warm-started solves
+  condensed_solver_ms         median of the solver's own run time in those solves
+  condensed_iterations        median active-set iterations in those solves
+  condensed_cold_solve_ms     median over 20 solves started from nothing (how the runtime solves)
+  condensed_fallbacks         solves where DAQP's answer was not a verified optimum (OSQP took over)
+  recondense_ms               median of set_b (RLS changed B: A^j B, H)
   update_recondense_solve_ms  median of an RLS update of B + set_b + solve
+  osqp_condensed_solve_ms, osqp_condensed_iterations, osqp_condensed_cold_solve_ms,
+  osqp_update_recondense_solve_ms     the same on OSQP (ADMM stages + polish)
+  solver_speedup_x            osqp_condensed_solve_ms / condensed_solve_ms
   sparse_solve_ms             median of SparseMpc.solve (1590 variables, OSQP, polish) on 3 states
   speedup_x                   sparse_solve_ms / condensed_solve_ms
   paper_speedup_x             806.7 ms (the paper's sparse solve, AMD 3975WX) / condensed_solve_ms
   max_abs_du                  max |u~_condensed - u~_sparse| over the horizon (model units)
-  max_abs_dcoeff_mm           the same on the coefficients in mm
+  max_abs_du_osqp             the same for the condensed form on OSQP
+  max_abs_dcoeff_mm           max |coeffs_condensed - coeffs_sparse| in mm
   blas_threads                OpenBLAS threads during the run (0 = could not be limited)
 
 OpenBLAS is limited to one thread inside this benchmark only: on a shared 2-core machine its
@@ -35,7 +41,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from cellrt.mpc import CondensedMpc, MpcLimits
+from cellrt.mpc import DEFAULT_SOLVER, SOLVERS, CondensedMpc, MpcLimits
 from cellrt.mpc_sparse import SparseMpc
 from cellrt.twin import chebyshev
 
@@ -117,43 +123,40 @@ def run(report: Callable[[str], None]) -> dict[str, float]:
     return figures
 
 
-def _run(report: Callable[[str], None]) -> dict[str, float]:
-    rng = np.random.default_rng(SEED)
-    sysd = _system(rng)
-    a, b, u_scale, z_ref, limits = sysd["a"], sysd["b"], sysd["u_scale"], sysd["z_ref"], sysd["limits"]
-    b_plant = 0.8 * b
-    kw = {"horizon": HORIZON, "limits": limits, "u_scale": u_scale}
-    ctl = CondensedMpc(a, b, **kw)
-
-    # 1. Receding horizon, warm-started: jobs of 6 cycles on the mismatched plant.
-    report(f"bench mpc: {N_SOLVES} warm-started condensed solves")
-    solve_ms, osqp_ms, iters, states = [], [], [], []
+def _receding(ctl: CondensedMpc, sysd: dict, rng: np.random.Generator) -> dict:
+    """N_SOLVES warm-started receding-horizon solves in jobs of HORIZON cycles, and N_COLD cold ones."""
+    a, z_ref = sysd["a"], sysd["z_ref"]
+    b_plant = 0.8 * sysd["b"]
+    solve_ms, solver_ms, iters, states, fallbacks = [], [], [], [], 0
     z = z_prev = None
     for t in range(N_SOLVES):
         if t % HORIZON == 0:  # a new job: a fresh flat-ish strip, no previous toolpath
             z, z_prev = 0.1 * rng.standard_normal(D_Z), None
         res = ctl.solve(z, z_ref, z_prev_mm=z_prev)
         solve_ms.append(res.solve_ms)
-        osqp_ms.append(res.osqp_ms)
+        solver_ms.append(res.solver_ms)
         iters.append(res.iterations)
+        fallbacks += bool(res.fallback)
         if len(states) < N_SPARSE and t % HORIZON == 2:
             states.append((z.copy(), None if z_prev is None else z_prev.copy()))
         z = a @ z + b_plant @ res.u_model[0] + 0.02 * rng.standard_normal(D_Z)
         z_prev = res.first_toolpath_mm
-
-    report(f"bench mpc: {N_COLD} cold condensed solves")
     cold_ms = []
     for z0, zp in states * (N_COLD // len(states) + 1):
         cold_ms.append(ctl.solve(z0, z_ref, z_prev_mm=zp, warm_start=False).solve_ms)
         if len(cold_ms) == N_COLD:
             break
+    return {"solve_ms": solve_ms, "solver_ms": solver_ms, "iters": iters, "states": states,
+            "cold_ms": cold_ms, "fallbacks": fallbacks}
 
-    # 2. RLS changes B after each cycle: re-condense (only B changes) and solve.
-    report(f"bench mpc: {N_UPDATES} RLS updates + re-condense + solve")
-    upd = CondensedMpc(a, b, **kw)
+
+def _updates(ctl: CondensedMpc, sysd: dict, rng: np.random.Generator) -> tuple[list[float], list[float]]:
+    """RLS changes B after each cycle: re-condense (only B changes) and solve."""
+    a, b, z_ref = sysd["a"], sysd["b"], sysd["z_ref"]
+    b_plant = 0.8 * b
     b_model, p_cov = b.copy(), RLS_P0 * np.eye(P)
     z, z_prev = 0.1 * rng.standard_normal(D_Z), None
-    res = upd.solve(z, z_ref)
+    res = ctl.solve(z, z_ref)
     update_ms, recondense_ms = [], []
     for t in range(N_UPDATES):
         u = res.u_model[0]
@@ -162,37 +165,62 @@ def _run(report: Callable[[str], None]) -> dict[str, float]:
         t0 = time.perf_counter()
         b_model, p_cov = _rls(b_model, p_cov, u, z_next - a @ z)
         t1 = time.perf_counter()
-        upd.set_b(b_model)
+        ctl.set_b(b_model)
         t2 = time.perf_counter()
-        res = upd.solve(z_next, z_ref, z_prev_mm=z_prev)
+        res = ctl.solve(z_next, z_ref, z_prev_mm=z_prev)
         update_ms.append((time.perf_counter() - t0) * 1e3)
         recondense_ms.append((t2 - t1) * 1e3)
         z = z_next if (t + 1) % HORIZON else 0.1 * rng.standard_normal(D_Z)
+    return update_ms, recondense_ms
 
-    # 3. The paper's sparse form on the same states with the same model; the answers must agree.
+
+def _run(report: Callable[[str], None]) -> dict[str, float]:
+    sysd = _system(np.random.default_rng(SEED))
+    a, b = sysd["a"], sysd["b"]
+    kw = {"horizon": HORIZON, "limits": sysd["limits"], "u_scale": sysd["u_scale"]}
+    # The same closed loops (same noise) on the production solver and on OSQP, the baseline.
+    loops, updates = {}, {}
+    for solver in SOLVERS:
+        report(f"bench mpc: {N_SOLVES} warm-started + {N_COLD} cold condensed solves on {solver}")
+        loops[solver] = _receding(CondensedMpc(a, b, solver=solver, **kw), sysd, np.random.default_rng(SEED + 1))
+        report(f"bench mpc: {N_UPDATES} RLS updates + re-condense + solve on {solver}")
+        updates[solver] = _updates(CondensedMpc(a, b, solver=solver, **kw), sysd, np.random.default_rng(SEED + 2))
+
+    # The paper's sparse form on the same states with the same model; the answers must agree.
     report(f"bench mpc: {N_SPARSE} sparse solves (1590 variables)")
     sparse = SparseMpc(a, b, **kw)
-    check = CondensedMpc(a, b, **kw)
-    sparse_ms, du, dc = [], 0.0, 0.0
-    for z0, zp in states:
-        rs = sparse.solve(z0, z_ref, z_prev_mm=zp)
-        rc = check.solve(z0, z_ref, z_prev_mm=zp, warm_start=False)
+    checks = {solver: CondensedMpc(a, b, solver=solver, **kw) for solver in SOLVERS}
+    sparse_ms, du, dc = [], dict.fromkeys(SOLVERS, 0.0), 0.0
+    for z0, zp in loops[DEFAULT_SOLVER]["states"]:
+        rs = sparse.solve(z0, sysd["z_ref"], z_prev_mm=zp)
         sparse_ms.append(rs.solve_ms)
-        du = max(du, float(np.max(np.abs(rc.u_model - rs.u_model))))
-        dc = max(dc, float(np.max(np.abs(rc.coeffs_mm - rs.coeffs_mm))))
+        for solver, check in checks.items():
+            rc = check.solve(z0, sysd["z_ref"], z_prev_mm=zp, warm_start=False)
+            du[solver] = max(du[solver], float(np.max(np.abs(rc.u_model - rs.u_model))))
+            if solver == DEFAULT_SOLVER:
+                dc = max(dc, float(np.max(np.abs(rc.coeffs_mm - rs.coeffs_mm))))
 
-    condensed = float(np.median(solve_ms))
+    prod, base = loops[DEFAULT_SOLVER], loops["osqp"]
+    condensed = float(np.median(prod["solve_ms"]))
+    osqp_condensed = float(np.median(base["solve_ms"]))
     sparse_med = float(np.median(sparse_ms))
     return {
         "condensed_solve_ms": condensed,
-        "condensed_osqp_ms": float(np.median(osqp_ms)),
-        "condensed_iterations": float(np.median(iters)),
-        "condensed_cold_solve_ms": float(np.median(cold_ms)),
-        "recondense_ms": float(np.median(recondense_ms)),
-        "update_recondense_solve_ms": float(np.median(update_ms)),
+        "condensed_solver_ms": float(np.median(prod["solver_ms"])),
+        "condensed_iterations": float(np.median(prod["iters"])),
+        "condensed_cold_solve_ms": float(np.median(prod["cold_ms"])),
+        "condensed_fallbacks": prod["fallbacks"],
+        "recondense_ms": float(np.median(updates[DEFAULT_SOLVER][1])),
+        "update_recondense_solve_ms": float(np.median(updates[DEFAULT_SOLVER][0])),
+        "osqp_condensed_solve_ms": osqp_condensed,
+        "osqp_condensed_iterations": float(np.median(base["iters"])),
+        "osqp_condensed_cold_solve_ms": float(np.median(base["cold_ms"])),
+        "osqp_update_recondense_solve_ms": float(np.median(updates["osqp"][0])),
+        "solver_speedup_x": osqp_condensed / condensed,
         "sparse_solve_ms": sparse_med,
         "speedup_x": sparse_med / condensed,
         "paper_speedup_x": PAPER_SPARSE_MS / condensed,
-        "max_abs_du": du,
+        "max_abs_du": du[DEFAULT_SOLVER],
+        "max_abs_du_osqp": du["osqp"],
         "max_abs_dcoeff_mm": dc,
     }

@@ -4,11 +4,13 @@
   marker is missing from all 4 tries (FakeVicon retries 3 times) at the initial capture.
 - TCP force over the limit: [motion] force_limit_n = 100 N, below the wheel's ~150 N pinch;
   the arm stops itself at the first point of the first pass.
-- MPC infeasible mid-job: [mpc] max_change_mm = 5e-5 mm. The previous toolpath is always inside
-  the change bound, so the bound alone cannot empty the problem; but a plan meets the envelope
-  only to the solver's precision (cycle 2's path reaches -45.00005 mm, inside the arm's 1 um
+- MPC infeasible mid-job: [mpc] max_change_mm = 5e-5 mm on OSQP. The previous toolpath is always
+  inside the change bound, so the bound alone cannot empty the problem; but an OSQP plan meets the
+  envelope only to ADMM's precision (cycle 2's path reaches -45.00005 mm, inside the arm's 1 um
   safety tolerance), and a change bound finer than that conflicts with the envelope: the plan
-  for cycle 3 fails with the diagnosis "envelope conflicts with change bound".
+  for cycle 3 fails with the diagnosis "envelope conflicts with change bound". DAQP, the default
+  solver, meets the envelope exactly, so the same plan on it never becomes infeasible: that is
+  checked too.
 - The twin's prediction off the measurement by more than [motion] max_model_error_mm = 0.5 mm
   (the stiffer coupon is ~4 mm off in cycle 1): the update of cycle 1 faults.
 
@@ -56,7 +58,8 @@ def test_force_over_the_limit(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_mpc_infeasible_mid_job(tmp_path):
-    out = run_device_fault(tmp_path, {"end_margin_mm = 0.5": "end_margin_mm = 0.5\nmax_change_mm = 5e-5"}, seed=5)
+    fine = "end_margin_mm = 0.5\nmax_change_mm = 5e-5"
+    out = run_device_fault(tmp_path, {"end_margin_mm = 0.5": fine + '\nsolver = "osqp"'}, seed=5)
     fault = check_job_faulted(out, "MPC")
     assert fault["state"] == "plan", fault
     assert "MPC infeasible: first move: envelope conflicts with change bound" in fault["cause"], fault
@@ -65,6 +68,15 @@ def test_mpc_infeasible_mid_job(tmp_path):
     records = out.cycle_records()
     assert len(records) >= 3, records
     assert len(out.log["Toolpath"]) == len(records) - 1
+
+
+@pytest.mark.timeout(60)
+def test_an_exact_solver_keeps_a_fine_change_bound_feasible(tmp_path):
+    """The same plan on DAQP: its plans meet the envelope exactly, the job runs to its end."""
+    plan = fault_plan(tmp_path, replace={"end_margin_mm = 0.5": "end_margin_mm = 0.5\nmax_change_mm = 5e-5"})
+    out = run_fault_job(plan, FaultCase(None), tmp_path / "job", speed=0.0, seed=5)
+    assert out.first_fault() is None and out.returncode == 0, out.describe()
+    assert len(out.cycle_records()) >= 4, out.describe()
 
 
 @pytest.mark.timeout(60)

@@ -3,7 +3,8 @@
 cycle: snapshot in -> next toolpath out, on the runtime's own code path:
     geometry (markers -> deflection) + lift + trigger check + RLS update of B +
     re-condense + MPC solve + publishing the records on a real bus (in-process router),
-measured over many cycles of markers from the surrogate plant, on the default plan and twin.
+measured over many cycles of markers from the surrogate plant, on the default plan and twin;
+    with the MPC solve alone on the real twin's QPs, and how many of them DAQP left to OSQP.
 dry_run: wall time of `cellrt dry-run` (6 cycles), process start-up included.
 """
 
@@ -37,6 +38,14 @@ def _cycle(report, n: int = 120) -> dict[str, float]:
     times: list[float] = []
     with Bus(BusConfig.router(ep), plan.job.cell_id, "runtime") as bus:
         rt = Runtime(plan, twin, bus, adapt=True)
+        solves: list = []  # every MPC answer, to count those DAQP could not give (OSQP took over)
+        solve = rt.mpc.solve
+
+        def counted(*args, **kwargs):
+            solves.append(solve(*args, **kwargs))
+            return solves[-1]
+
+        rt.mpc.solve = counted
         plant = Plant(seed=0)
         markers = [m.Marker(label=k, position_mm=list(map(float, p)), occluded=o) for k, p, o in plant.markers(rng)]
         rt._capture_snapshot = None
@@ -56,7 +65,13 @@ def _cycle(report, n: int = 120) -> dict[str, float]:
             rt._plan()
             times.append((time.perf_counter() - t0) * 1e3)
     report(f"cycle: {n} cycles computed")
-    return {"compute_p50_ms": procs.percentile(times, 50), "compute_p99_ms": procs.percentile(times, 99)}
+    return {
+        "compute_p50_ms": procs.percentile(times, 50),
+        "compute_p99_ms": procs.percentile(times, 99),
+        "solve_p50_ms": procs.percentile([r.solve_ms for r in solves], 50),
+        "solve_max_ms": max(r.solve_ms for r in solves),
+        "solver_fallbacks": sum(bool(r.fallback) for r in solves),
+    }
 
 
 def _dry_run(report) -> dict[str, float]:

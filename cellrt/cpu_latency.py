@@ -4,8 +4,8 @@ Why: a bus round trip is a chain of thread wake-ups across processes (publisher,
 router, subscriber and back). An idle CPU sleeps, and waking it costs its exit
 latency; on a VM (haltpoll) or a PC with deep C-states that is tens of
 microseconds per wake-up, several per round trip. Measured on a 2-core VM: a
-100 B round trip through the router takes 230-410 us with the CPUs free to
-sleep and 85-90 us with this request held (`cellrt bench --only bus` measures
+100 B round trip through the router takes 320-410 us with the CPUs free to
+sleep and 85-100 us with this request held (`cellrt bench --only bus` measures
 both in one run). Real-time setups (cyclictest, robot controllers) make the
 same request.
 

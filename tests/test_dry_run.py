@@ -76,6 +76,9 @@ def test_a_whole_job_is_in_the_log(job):
     assert len(by["PlanResult"]) == n_cycles and len(by["TwinPrediction"]) == n_cycles
     assert len(by["Snapshot"]) >= n_cycles + 1
     assert by["JobMetadata"][0]["twin_hash"] and "[job]" in by["JobMetadata"][0]["plan_toml"]
+    # Whether the host kept its CPUs awake for the bus (docs/latency.md): microseconds or "none".
+    wake = by["JobMetadata"][0]["options"]["cpu_wake_latency_us"]
+    assert wake == "none" or (isinstance(wake, int) and wake >= 0), wake
     names = [n for n, _ in st.metadata]
     assert "job" in names and all(f"cycle-{k}" in names for k in range(n_cycles + 1))
 

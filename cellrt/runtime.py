@@ -347,6 +347,12 @@ class Runtime(CycleModel):
             except Exception:
                 pass
 
+    def _report_wake_request(self) -> None:
+        """Asked for and refused (no access to /dev/cpu_dma_latency): the operator hears it once per job."""
+        if self.bus.config.wake_latency_us is not None and cpu_latency.held() is None:
+            self.progress("no CPU wake-latency request could be held: bus round trips are slower "
+                          "(docs/latency.md: the udev rule)")
+
     def _job(self) -> None:
         self.bus.publish(
             topics.RUNTIME_JOB,
@@ -369,6 +375,7 @@ class Runtime(CycleModel):
         self.start()  # type: ignore[attr-defined]
         self._preflight()
         self.progress(f"job {self.job_id}: preflight ok")
+        self._report_wake_request()
         if self.resume_point is not None:
             self._resync(self.resume_point)
         else:

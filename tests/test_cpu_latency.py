@@ -122,3 +122,22 @@ def test_the_real_device_is_held_by_a_router_process(bus_endpoint):
         assert cpu_latency.DEVICE in fds
     finally:
         procs.stop(p)
+
+
+def test_a_job_says_when_its_request_was_refused(tmp_path, monkeypatch, router):
+    from cellrt import plan as planlib
+    from cellrt.runtime import Runtime
+    from cellrt.twin import twinfile
+
+    plan = planlib.load(procs.ROOT / "plans" / "large-deformation.toml")
+    twin = twinfile.load(plan.twin_path)
+    lines: list[str] = []
+    monkeypatch.setattr(cpu_latency, "DEVICE", str(tmp_path / "missing" / "cpu_dma_latency"))
+    with Bus(BusConfig.client(router), plan.job.cell_id, "runtime") as bus:
+        rt = Runtime(plan, twin, bus, progress=lines.append)
+        rt._report_wake_request()
+        assert len(lines) == 1 and "no CPU wake-latency request" in lines[0]
+        lines.clear()
+        bus.config.wake_latency_us = None  # turned off on purpose: nothing to report
+        rt._report_wake_request()
+        assert lines == []

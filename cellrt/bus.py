@@ -51,14 +51,6 @@ def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV, DEFAULT_ENDPOINT)
 
 
-def default_wake_latency() -> int | None:
-    try:
-        return cpu_latency.default_request()
-    except ValueError as e:
-        where, _, what = str(e).partition(": ")
-        raise BadInput(where, what) from None
-
-
 @dataclass
 class BusConfig:
     """What a node needs to join the cell's bus.
@@ -77,7 +69,7 @@ class BusConfig:
     zenoh: dict[str, Any] = field(default_factory=dict)
     # The CPU wake-up latency (us) requested while the session is open; None asks for nothing
     # (cellrt/cpu_latency.py says why a bus round trip depends on it).
-    wake_latency_us: int | None = field(default_factory=default_wake_latency)
+    wake_latency_us: int | None = field(default_factory=cpu_latency.default_request)
     source: str = ""  # the cell file this came from: every error about it names the file
 
     @classmethod
@@ -144,7 +136,7 @@ class BusConfig:
             v = raw.get(key, 1000 if key == "lease_ms" else 3000)
             if not isinstance(v, int) or isinstance(v, bool) or not 100 <= v <= 60_000:
                 raise BadInput(f"{where}: {key}", f"expected an integer from 100 to 60000 (ms), got {v!r}")
-        wake = raw["cpu_wake_latency_us"] if "cpu_wake_latency_us" in raw else default_wake_latency()
+        wake = raw["cpu_wake_latency_us"] if "cpu_wake_latency_us" in raw else cpu_latency.default_request()
         if wake is not None and (not isinstance(wake, int) or isinstance(wake, bool) or not 0 <= wake <= 10_000):
             raise BadInput(
                 f"{where}: cpu_wake_latency_us", f"expected an integer from 0 to 10000 (us) or null, got {wake!r}"

@@ -26,6 +26,8 @@ import os
 import struct
 import threading
 
+from cellrt.errors import BadInput
+
 log = logging.getLogger("cellrt.cpu_latency")
 
 DEVICE = "/dev/cpu_dma_latency"
@@ -49,7 +51,7 @@ def default_request() -> int | None:
         return None
     if raw.isdigit() and int(raw) <= 10_000:
         return int(raw)
-    raise ValueError(f"${ENV}: expected microseconds from 0 to 10000 or 'off', got {raw!r}")
+    raise BadInput(f"${ENV}", f"expected microseconds from 0 to 10000 or 'off', got {raw!r}")
 
 
 def acquire(us: int | None) -> bool:

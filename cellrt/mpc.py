@@ -571,12 +571,6 @@ class _Problem:
             fallback=fallback,
         )
 
-    def osqp_result(self, coeffs: np.ndarray, z_pred: np.ndarray, z_ref: np.ndarray, info: Any, t0: float,
-                    stages: int = 1, kkt_residual: float = float("nan"), fallback: str = "") -> MpcResult:
-        return self.result(coeffs, z_pred, z_ref, t0, status=str(info.status), iterations=int(info.iter),
-                           solver_ms=float(info.run_time) * 1e3, polished=int(info.status_polish) == 1,
-                           stages=stages, kkt_residual=kkt_residual, fallback=fallback)
-
 
 _INFEASIBLE = {
     int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE),
@@ -588,6 +582,12 @@ _POLISH_NOT_NEEDED = 2  # OSQP 1.x info.status_polish: 1 done, -1 failed, 0 off,
 
 def _solved(info: Any) -> bool:
     return int(info.status_val) == _SOLVED
+
+
+def osqp_info(info: Any) -> dict[str, Any]:
+    """What an MpcResult reports of an OSQP run (the keyword arguments of `_Problem.result`)."""
+    return {"status": str(info.status), "iterations": int(info.iter), "solver_ms": float(info.run_time) * 1e3,
+            "polished": int(info.status_polish) == 1}
 
 
 def _upper_pattern(n: int) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
@@ -779,20 +779,23 @@ class CondensedMpc(_Problem):
         free = self.free_response(z0)
         q = 2.0 * self.linear_term(free, z_ref)
         lo, hi = self.bounds(z_prev)
-        fallback = ""
-        if self.solver == "daqp":
-            answer = self._daqp_solve(q, lo, hi, warm_start)
-            if isinstance(answer, str):
-                fallback = answer
-                log.warning("MPC: %s; solving with OSQP instead", fallback)
-            else:
-                w, y, status, iterations, solver_ms, kkt = answer
-                self._x_prev = self._shift(w, self.m)
-                self._y_prev = self._shift(y, self.m_move)
-                coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
-                return self.result(coeffs, self.predict(w, free), z_ref, t0, status=status,
-                                   iterations=iterations, solver_ms=solver_ms, kkt_residual=kkt,
-                                   solver="daqp")
+        answer = self._daqp_solve(q, lo, hi, warm_start) if self.solver == "daqp" else ""
+        if isinstance(answer, str):  # OSQP alone, or DAQP's answer could not be used (why)
+            if answer:
+                log.warning("MPC: %s; solving with OSQP instead", answer)
+            w, y, meta = self._osqp_solve(q, lo, hi, z_prev, warm_start)
+            meta["fallback"] = answer
+        else:
+            w, y, meta = answer
+        self._x_prev = self._shift(w, self.m)
+        self._y_prev = self._shift(y, self.m_move)
+        coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
+        return self.result(coeffs, self.predict(w, free), z_ref, t0, **meta)
+
+    def _osqp_solve(
+        self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_prev: np.ndarray | None, warm_start: bool
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """The QP on OSQP: (w, multipliers, what the result reports); raises if it has no answer."""
         if self._osqp_p_stale:
             self._solver.update(Px=self._px())
             self._osqp_p_stale = False
@@ -809,16 +812,13 @@ class CondensedMpc(_Problem):
             self._solver.update_settings(rho=float(self.settings.get("rho", 0.1)))
             self._solver.warm_start(x=np.zeros(self.nv), y=np.zeros(self.n * self.m_move))
         w, y, info, stages, kkt = self._staged_solve(q, lo, hi, z_prev)
-        self._x_prev = self._shift(w, self.m)
-        self._y_prev = self._shift(y, self.m_move)
-        coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
-        return self.osqp_result(coeffs, self.predict(w, free), z_ref, info, t0, stages, kkt, fallback)
+        return w, y, {**osqp_info(info), "stages": stages, "kkt_residual": kkt}
 
     def _daqp_solve(
         self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, warm_start: bool
-    ) -> tuple[np.ndarray, np.ndarray, str, int, float, float] | str:
-        """The QP on DAQP: (w, multipliers, status, iterations, solver ms, KKT residual) when the
-        answer is a verified optimum, else why not (the caller then solves on OSQP, which also
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | str:
+        """The QP on DAQP: (w, multipliers, what the result reports) when the answer is a verified
+        optimum, else why not (the caller then solves on OSQP, which also
         diagnoses an infeasible problem). A warm start gives DAQP the shifted previous multipliers,
         i.e. the previous plan's active set; the optimum is unique (P is positive definite), so a
         warm and a cold start agree to rounding."""
@@ -836,7 +836,8 @@ class CondensedMpc(_Problem):
         if not kkt <= KKT_TOL:
             return f"DAQP's answer fails the KKT check ({kkt:.1e} > {KKT_TOL:.0e})"
         ms = (float(info["solve_time"]) + float(info["setup_time"])) * 1e3
-        return w, y, status, int(info["iterations"]), ms, kkt
+        return w, y, {"status": status, "iterations": int(info["iterations"]), "solver_ms": ms,
+                      "kkt_residual": kkt, "solver": "daqp"}
 
     def _set_eps(self, eps: float) -> None:
         if eps != self._eps:

@@ -24,7 +24,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from cellrt.mpc import MpcResult, _matrix, _Problem, _solved
+from cellrt.mpc import MpcResult, _matrix, _Problem, _solved, osqp_info
 
 # OSQP's defaults (adaptive rho), as the paper ran it, at the loosest tolerance whose polished answer
 # agrees with the condensed one to 1e-6 at paper size (cellrt.benchmarks.mpc reports max_abs_du).
@@ -107,7 +107,7 @@ class SparseMpc(_Problem):
         x = np.array(res.x, dtype=float)
         z_pred = np.vstack([z0, x[: self.nz].reshape(self.n, self.d_z)])
         coeffs = x[self.nz:].reshape(self.n, self.p) * self.u_scale
-        return self.osqp_result(coeffs, z_pred, z_ref, res.info, t0)
+        return self.result(coeffs, z_pred, z_ref, t0, **osqp_info(res.info))
 
 
 __all__ = ["SparseMpc"]

@@ -20,7 +20,7 @@ from pathlib import Path
 from cellrt import plan as planlib
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import BadInput, CellrtError
-from cellrt.launch import ProcessGroup
+from cellrt.launch import ProcessGroup, free_endpoint
 from cellrt.recorder import default_log_path
 from cellrt.topics import DRIVERS
 
@@ -116,14 +116,6 @@ def _plan_keys(conflicts: tuple[str, ...]) -> str:
     return ", ".join(named) or "mpc"
 
 
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def dry_run(opts: DryRunOptions) -> int:
     code, result, log_path, wall = run_job(opts)
     if result is not None:
@@ -150,7 +142,7 @@ def run_job(opts: DryRunOptions):
     strip = Path(point.options["strip_state"]) if point is not None and point.options.get("strip_state") else (
         log_path.with_name(log_path.name.removesuffix(".mcap") + ".strip.npz"))
     options = {"devices": opts.devices, "seed": prep.seed, "speed": opts.speed, "strip_state": str(strip)}
-    endpoint = opts.endpoint or _free_endpoint()
+    endpoint = opts.endpoint or free_endpoint()
     cell_id = plan.job.cell_id
     say = (lambda line: None) if opts.quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
     child_logs = Path(tempfile.mkdtemp(prefix="cellrt-dry-run-"))

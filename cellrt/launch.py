@@ -14,14 +14,45 @@ import contextlib
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger("cellrt.launch")
 _groups: list[ProcessGroup] = []
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """A TCP endpoint on a port nobody uses now (for a router of our own)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def endpoint_address(endpoint: str) -> tuple[str, int]:
+    """`tcp/127.0.0.1:7447` -> ("127.0.0.1", 7447)."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    return host, int(port)
+
+
+def wait_listening(
+    host: str, port: int, timeout_s: float, gone: Callable[[], bool] | None = None, poll_s: float = 0.02
+) -> bool:
+    """Poll until something accepts TCP connections on host:port: True. False when timeout_s has
+    passed or `gone()` says the process that should listen has exited; the caller says which."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((host, port)) == 0:
+                return True
+        if gone is not None and gone():
+            return False
+        time.sleep(poll_s)
+    return False
 
 
 @dataclass

@@ -79,14 +79,13 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
     from cellrt import topics
     from cellrt.dryrun import (
         DryRunOptions,
-        _free_endpoint,
         _summary,
         check_recorder,
         drive,
         prepare,
         stop_cell,
     )
-    from cellrt.launch import ProcessGroup
+    from cellrt.launch import ProcessGroup, free_endpoint
     from cellrt.recorder import default_log_path
     from cellrt.runtime import Runtime
     from drivers import cellfile
@@ -107,7 +106,7 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
     with ProcessGroup(child_logs) as group:
         try:
             if endpoint is None:
-                endpoint = _free_endpoint()
+                endpoint = free_endpoint()
                 start_router(group, endpoint)
             recorder = group.start_cellrt("recorder", "record", "--bus", endpoint, "--cell-id", cell_id, "--out", str(log_path))
             for node in topics.DRIVERS:

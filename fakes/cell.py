@@ -10,7 +10,7 @@ from typing import Any
 from cellrt import topics
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import CellrtError
-from cellrt.launch import ProcessGroup
+from cellrt.launch import ProcessGroup, endpoint_address, wait_listening
 
 NODES = ("plant", *topics.DRIVERS)
 
@@ -78,18 +78,10 @@ def up(endpoint: str, cell_id: str, plan_path: str | None, seed: int, speed: flo
 
 
 def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 10.0) -> None:
-    import socket
-    import time
-
     group.start_cellrt("router", "router", "--bus", endpoint)
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        dead = group.dead()
-        if dead:
-            raise CellrtError(f"the bus router exited: {group.tail(dead[0])}")
-        time.sleep(0.05)
+    if wait_listening(*endpoint_address(endpoint), timeout_s, gone=lambda: bool(group.dead()), poll_s=0.05):
+        return
+    dead = group.dead()
+    if dead:
+        raise CellrtError(f"the bus router exited: {group.tail(dead[0])}")
     raise CellrtError(f"the bus router did not listen on {endpoint} within {timeout_s:.0f} s")

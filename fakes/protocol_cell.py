@@ -13,12 +13,11 @@ from __future__ import annotations
 import json
 import random
 import socket
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cellrt import topics
+from cellrt import launch, topics
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import CellrtError
 from cellrt.launch import ProcessGroup
@@ -122,15 +121,12 @@ def control(host: str, port: int, command: str, timeout_s: float = 2.0) -> str:
 
 
 def wait_listening(host: str, port: int, timeout_s: float, group: ProcessGroup | None = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, port)) == 0:
-                return
-        if group is not None and group.dead():
-            dead = group.dead()[0]
-            raise CellrtError(f"{dead.name} exited: {group.tail(dead)}")
-        time.sleep(0.02)
+    gone = None if group is None else (lambda: bool(group.dead()))
+    if launch.wait_listening(host, port, timeout_s, gone=gone):
+        return
+    if group is not None and group.dead():
+        dead = group.dead()[0]
+        raise CellrtError(f"{dead.name} exited: {group.tail(dead)}")
     raise CellrtError(f"nothing listens on {host}:{port} after {timeout_s:.0f} s")
 
 

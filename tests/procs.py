@@ -7,8 +7,9 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from cellrt import launch
 
 ROOT = Path(__file__).resolve().parent.parent
 _live: list[subprocess.Popen] = []
@@ -83,14 +84,8 @@ def stop_all() -> None:
 
 
 def wait_port(ep: str, timeout: float = 10.0) -> None:
-    host, port = ep.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on {ep}")
+    if not launch.wait_listening(*launch.endpoint_address(ep), timeout, poll_s=0.05):
+        raise TimeoutError(f"nothing listens on {ep}")
 
 
 def start_router(ep: str) -> subprocess.Popen:

@@ -13,18 +13,14 @@ from contextlib import contextmanager
 import procs
 import pytest
 
+from cellrt import launch
 from drivers import cellfile
 from fakes.protocol_cell import FRAME, PINS, free_loopback_host, protocol_cell_file  # noqa: F401
 
 
 def wait_port(host: str, port: int, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, port)) == 0:
-                return
-        time.sleep(0.02)
-    raise TimeoutError(f"nothing listens on {host}:{port}")
+    if not launch.wait_listening(host, port, timeout):
+        raise TimeoutError(f"nothing listens on {host}:{port}")
 
 
 def control(host: str, port: int, command: str) -> str:

@@ -27,19 +27,15 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from cellrt import launch
 from cellrt.benchmarks.procs import percentile, spawn, stop
 
 K_FRAMES = 10
 
 
 def _wait_port(host: str, port: int, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, port)) == 0:
-                return
-        time.sleep(0.02)
-    raise RuntimeError(f"nothing listens on {host}:{port}")
+    if not launch.wait_listening(host, port, timeout_s):
+        raise RuntimeError(f"nothing listens on {host}:{port}")
 
 
 def _control(host: str, port: int, command: str) -> str:

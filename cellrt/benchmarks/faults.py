@@ -27,7 +27,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,8 +37,8 @@ from pathlib import Path
 
 import psutil
 
+from cellrt import launch, topics
 from cellrt import messages as m
-from cellrt import topics
 from cellrt.logread import LogState, iter_log
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -81,22 +80,11 @@ def fault_plan(tmp: Path, extra: str = "", replace: dict[str, str] | None = None
     return p
 
 
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def _wait_port(ep: str, proc: subprocess.Popen, timeout_s: float) -> None:
-    host, port = ep.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        if proc.poll() is not None:
-            raise RuntimeError(f"dry-run exited ({proc.returncode}) before its router listened on {ep}")
-        time.sleep(0.02)
+    if launch.wait_listening(*launch.endpoint_address(ep), timeout_s, gone=lambda: proc.poll() is not None):
+        return
+    if proc.poll() is not None:
+        raise RuntimeError(f"dry-run exited ({proc.returncode}) before its router listened on {ep}")
     raise RuntimeError(f"no router on {ep} within {timeout_s:.0f} s")
 
 
@@ -335,7 +323,7 @@ def run_fault_job(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     log_path = workdir / "job.mcap"
-    ep = free_endpoint()
+    ep = launch.free_endpoint()
     args = [sys.executable, "-m", "cellrt.cli", "dry-run", str(plan), "--log", str(log_path), "--speed", str(speed),
             "--bus", ep, *extra_args]
     if seed is not None:

@@ -5,17 +5,14 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 
+from cellrt import launch
+from cellrt.launch import free_endpoint
 
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+__all__ = ["children", "free_endpoint", "percentile", "router", "spawn", "stop", "wait_listening"]
 
 
 def spawn(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
@@ -42,14 +39,8 @@ def stop(p: subprocess.Popen, timeout: float = 10.0) -> None:
 
 
 def wait_listening(ep: str, timeout: float = 10.0) -> None:
-    host, port = ep.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"router did not come up on {ep}")
+    if not launch.wait_listening(*launch.endpoint_address(ep), timeout, poll_s=0.05):
+        raise RuntimeError(f"router did not come up on {ep}")
 
 
 @contextlib.contextmanager

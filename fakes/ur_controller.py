@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from fakes.wire import accept_loop, recv_exact, serve_control_lines
+from fakes.wire import accept_loop, recv_exact, serve_control_lines, serve_until
 
 log = logging.getLogger("cellrt.fake.ur")
 
@@ -813,14 +813,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.bus:
             bus = stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "ur-controller"))
             plant = PlantCoupling(bus)
-        ctl = Controller(a.host, frame, pins, plant, a.control_port, a.max_speed)
-        ctl.start()
-        print(f"ready {a.host}", flush=True)
-        try:
-            while not stop.wait(0.2):
-                pass
-        finally:
-            ctl.close()
+        serve_until(stop, Controller(a.host, frame, pins, plant, a.control_port, a.max_speed), a.host)
     return 0
 
 

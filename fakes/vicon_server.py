@@ -34,7 +34,7 @@ import threading
 import time
 from typing import Any
 
-from fakes.wire import accept_loop, recv_exact, serve_control_lines
+from fakes.wire import accept_loop, recv_exact, serve_control_lines, serve_until
 
 log = logging.getLogger("cellrt.fake.vicon")
 
@@ -294,14 +294,7 @@ def main(argv: list[str] | None = None) -> int:
             source: Any = WorldSource(stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "vicon-server")))
         else:
             source = PlantSource(a.standalone_seed)
-        server = ViconServer(a.host, source, a.subject, a.rate, a.control_port)
-        server.start()
-        print(f"ready {a.host}", flush=True)
-        try:
-            while not stop.wait(0.2):
-                pass
-        finally:
-            server.close()
+        serve_until(stop, ViconServer(a.host, source, a.subject, a.rate, a.control_port), a.host)
     return 0
 
 

@@ -32,6 +32,17 @@ def accept_loop(listener: socket.socket, stop: threading.Event, handler: Callabl
         threading.Thread(target=handler, args=(conn, peer), daemon=True).start()
 
 
+def serve_until(stop: threading.Event, server, host: str) -> None:
+    """Start `server`, tell the parent `ready HOST` on stdout, serve until `stop`, then close it."""
+    server.start()
+    print(f"ready {host}", flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        server.close()
+
+
 def serve_control_lines(sock: socket.socket, control: Callable[[str], str]) -> None:
     """The fault-injection port: one command per line in, one reply per line out."""
     with sock, sock.makefile("rwb", buffering=0) as f:

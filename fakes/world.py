@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from cellrt import messages as m
 from cellrt.bus import Bus
+from cellrt.clients import Commander
 from fakes.plant import Plant, PlantParams
 
 log = logging.getLogger("cellrt.fake.world")
@@ -124,22 +124,10 @@ class PlantLink:
 
     def __init__(self, bus: Bus, owner: str) -> None:
         self.bus = bus
-        self.job_id = f"fake-{owner}"
-        self._seq = 0
-        self._lock = threading.Lock()
+        self._commands = Commander(bus, f"fake-{owner}")
 
     def call(self, action: str, timeout_s: float = 5.0, toolpath: m.Toolpath | None = None, **args: Any) -> dict[str, Any]:
-        with self._lock:
-            self._seq += 1
-            seq = self._seq
-        cmd = m.Command(
-            job_id=self.job_id,
-            seq=seq,
-            deadline_ns=time.time_ns() + int(timeout_s * 1e9),
-            action=action,
-            toolpath=toolpath,
-            args=args,
-        )
+        cmd = self._commands.command(action, timeout_s, toolpath, **args)
         rep = self.bus.request(NODE, cmd, timeout_s=timeout_s)
         if not rep.ok:
             raise RuntimeError(f"plant {action}: {rep.reason}")

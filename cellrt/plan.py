@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
 from msgspec import Meta, Struct
@@ -150,6 +150,18 @@ def _key_path(msg: str) -> tuple[str, str]:
     return problem, key
 
 
+T = TypeVar("T")
+
+
+def convert(raw: Any, cls: type[T], where: str) -> T:
+    """msgspec's typed conversion of a parsed file; a mismatch is one BadInput naming the key."""
+    try:
+        return msgspec.convert(raw, cls)
+    except msgspec.ValidationError as e:
+        problem, key = _key_path(str(e))
+        raise BadInput(f"{where}: {key}" if key else where, problem) from None
+
+
 def loads(text: str, where: str = "plan") -> Plan:
     try:
         raw = tomllib.loads(text)
@@ -158,11 +170,7 @@ def loads(text: str, where: str = "plan") -> Plan:
         raise BadInput(where, f"not valid TOML: {e}") from None
     except RecursionError:  # arrays nested thousands deep: was a traceback (tests/bad_inputs)
         raise BadInput(where, "not valid TOML: nested too deeply") from None
-    try:
-        plan = msgspec.convert(raw, Plan)
-    except msgspec.ValidationError as e:
-        problem, key = _key_path(str(e))
-        raise BadInput(f"{where}: {key}" if key else where, problem) from None
+    plan = convert(raw, Plan, where)
     _check(plan, where)
     return plan
 

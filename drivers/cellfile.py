@@ -125,12 +125,6 @@ class CellFile(_S, kw_only=True):
         return self.gripper.host or self.arm.host
 
 
-def _key_path(msg: str) -> tuple[str, str]:
-    from cellrt.plan import _key_path as plan_key_path
-
-    return plan_key_path(msg)
-
-
 def loads(text: str, where: str = "cell file") -> CellFile:
     try:
         raw = tomllib.loads(text)
@@ -139,11 +133,9 @@ def loads(text: str, where: str = "cell file") -> CellFile:
     for key in ("path", "text"):
         if key in raw:
             raise BadInput(f"{where}: {key}", "unknown key")
-    try:
-        cell = msgspec.convert(raw, CellFile)
-    except msgspec.ValidationError as e:
-        problem, key = _key_path(str(e))
-        raise BadInput(f"{where}: {key}" if key else where, problem) from None
+    from cellrt.plan import convert  # here, not at the top: a driver's start-up needs no plan module
+
+    cell = convert(raw, CellFile, where)
     _check(cell, where)
     return cell
 

@@ -10,9 +10,9 @@ import sys
 
 import msgspec
 import pytest
-from test_audit_support import ROOT, advertised, dry_run_log, edit_json, rewrite
+from test_audit_support import ROOT, advertised, dry_run_log, edit_json, rewrite, run_cli
 
-from cellrt import audit, cli
+from cellrt import audit
 from cellrt import messages as m
 from cellrt.logread import LogState, iter_log
 
@@ -22,12 +22,6 @@ def log():
     return dry_run_log()
 
 
-def _run(argv, capsys) -> tuple[int, str, str]:
-    code = cli.main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def _job_end(path) -> m.JobEnd:
     ends = [m.decode(x.data, m.JobEnd) for x in iter_log(path) if x.type_name == "JobEnd"]
     assert len(ends) == 1
@@ -35,7 +29,7 @@ def _job_end(path) -> m.JobEnd:
 
 
 def test_json_contract(log, capsys) -> None:
-    code, out, _ = _run(["audit", log, "--json"], capsys)
+    code, out, _ = run_cli(["audit", log, "--json"], capsys)
     s = json.loads(out)
     assert code == 0, s["problems"]
     for key in ("job", "complete", "truncated", "faults", "state_sequence_valid", "final_max_error_mm", "cycles"):
@@ -53,7 +47,7 @@ def test_json_contract(log, capsys) -> None:
         assert c["max_error_mm"] >= 0 and c["solve_ms"] > 0 and isinstance(c["rls_updated"], bool)
     assert {u["cycle"] for u in s["rls_updates"]} == {c["index"] for c in s["cycles"] if c["rls_updated"]}
     assert set(s["state_times_s"]) >= {"plan", "home", "grip", "stream", "return", "release", "capture", "update"}
-    code, out, _ = _run(["audit", log], capsys)
+    code, out, _ = run_cli(["audit", log], capsys)
     assert code == 0 and "verdict   COMPLETE; integrity OK" in out
 
 
@@ -80,9 +74,9 @@ def test_cut_off_logs(log, tmp_path, capsys) -> None:
             assert f"cycle {len(whole) + 1}" in t["lost"] or "initial capture" in t["lost"]
         seen.append(len(whole))
     assert seen == sorted(seen) and seen[0] == 0 and seen[-1] == len(full["cycles"])
-    code, out, err = _run(["audit", cut, "--json"], capsys)  # exit 0 on a cut-off log
+    code, out, err = run_cli(["audit", cut, "--json"], capsys)  # exit 0 on a cut-off log
     assert code == 0 and json.loads(out)["truncated"] is True and err == ""
-    code, out, _ = _run(["audit", cut], capsys)
+    code, out, _ = run_cli(["audit", cut], capsys)
     assert code == 0 and "TRUNCATED" in out
 
 
@@ -95,7 +89,7 @@ def test_missing_state_fails_integrity(log, tmp_path, capsys) -> None:
         return msg.data
 
     bad = rewrite(log, tmp_path / "tampered.mcap", drop)
-    code, out, _ = _run(["audit", bad, "--json"], capsys)
+    code, out, _ = run_cli(["audit", bad, "--json"], capsys)
     s = json.loads(out)
     assert code == 1 and not s["integrity_ok"] and not s["state_sequence_valid"]
     assert any("cycle 2 did not pass every state" in p and "stream" in p for p in s["state_problems"])
@@ -122,10 +116,10 @@ def test_toolpath_outside_envelope_fails(log, tmp_path) -> None:
 def test_not_mcap_is_one_line_exit_2(tmp_path, capsys, content) -> None:
     p = tmp_path / "x.mcap"
     p.write_bytes(content)
-    code, out, err = _run(["audit", p], capsys)
+    code, out, err = run_cli(["audit", p], capsys)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and str(p) in err
-    code, _, err = _run(["audit", tmp_path / "missing.mcap"], capsys)
+    code, _, err = run_cli(["audit", tmp_path / "missing.mcap"], capsys)
     assert code == 2 and "not found" in err
 
 
@@ -191,7 +185,7 @@ def test_live_channel_mapping_matches_the_log(log) -> None:
 
 def test_live_refuses_without_the_extra(monkeypatch, capsys) -> None:
     monkeypatch.setitem(sys.modules, "foxglove", None)  # `import foxglove` now raises ImportError
-    code, out, err = _run(["live", "--port", "0"], capsys)
+    code, out, err = run_cli(["live", "--port", "0"], capsys)
     assert code == 1 and out == ""
     assert len(err.strip().splitlines()) == 1 and "foxglove-sdk" in err and "cellrt[live]" in err
 

@@ -23,6 +23,15 @@ _DIR = Path(tempfile.mkdtemp(prefix="cellrt-test-audit-"))
 atexit.register(shutil.rmtree, _DIR, True)
 
 
+def run_cli(argv, capsys) -> tuple[int, str, str]:
+    """`cellrt ARGV...` in this process: (exit code, stdout, stderr)."""
+    from cellrt import cli
+
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
 @functools.cache
 def dry_run_log(*extra: str) -> Path:
     """A real dry run's log (one per set of extra arguments, shared by every module of the session)."""

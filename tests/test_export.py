@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from test_audit_support import dry_run_log
+from test_audit_support import dry_run_log, run_cli
 
-from cellrt import audit, cli
+from cellrt import audit
 from cellrt.twin import dataset, twinfile
 
 TINY = {"n_obs": 8, "hidden_enc": [8], "hidden_dec": [8], "epochs": 3, "val_parts": 1, "batch_size": 8,
@@ -33,12 +33,6 @@ def logs(tmp_path_factory):
     return [full, cut_mcap, dry_run_log("--no-adapt")]
 
 
-def _run(argv, capsys) -> tuple[int, str, str]:
-    code = cli.main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def _config(tmp_path) -> str:
     p = tmp_path / "tiny.json"
     p.write_text(json.dumps(TINY))
@@ -48,7 +42,7 @@ def _config(tmp_path) -> str:
 def test_export_npz_truncates_to_the_common_cycle_count(logs, tmp_path, capsys) -> None:
     counts = [len(audit.audit(p)[0]["cycles"]) for p in logs]
     out = tmp_path / "set.npz"
-    code, _, err = _run(["export", *logs, "--npz", out], capsys)
+    code, _, err = run_cli(["export", *logs, "--npz", out], capsys)
     assert code == 0, err
     d = dataset.load([out])
     n = min(counts)
@@ -59,13 +53,13 @@ def test_export_npz_truncates_to_the_common_cycle_count(logs, tmp_path, capsys) 
     assert d.U[0].tolist() == [c["toolpath_mm"] for c in s["cycles"][:n]]
     if len(set(counts)) > 1:
         assert "truncated to the common" in err
-        code, _, err = _run(["export", *logs, "--npz", tmp_path / "strict.npz", "--strict"], capsys)
+        code, _, err = run_cli(["export", *logs, "--npz", tmp_path / "strict.npz", "--strict"], capsys)
         assert code == 2 and "--strict" in err and len(err.strip().splitlines()) == 1
 
 
 def test_export_csv(logs, tmp_path, capsys) -> None:
     out = tmp_path / "set.csv"
-    code, _, err = _run(["export", logs[0], "--csv", out], capsys)
+    code, _, err = run_cli(["export", logs[0], "--csv", out], capsys)
     assert code == 0, err
     rows = list(csv.DictReader(out.open()))
     n = len(audit.audit(logs[0])[0]["cycles"])
@@ -75,15 +69,15 @@ def test_export_csv(logs, tmp_path, capsys) -> None:
 def test_export_refuses_a_log_without_cycles(tmp_path, capsys) -> None:
     p = tmp_path / "x.mcap"
     p.write_text("not a log")
-    code, _, err = _run(["export", p, "--npz", tmp_path / "o.npz"], capsys)
+    code, _, err = run_cli(["export", p, "--npz", tmp_path / "o.npz"], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1
 
 
 def test_export_then_train_and_train_from_logs(logs, tmp_path, capsys) -> None:
     cfg = _config(tmp_path)
     npz = tmp_path / "set.npz"
-    assert _run(["export", *logs, "--npz", npz], capsys)[0] == 0
-    code, _, err = _run(["train", npz, "--out", tmp_path / "a.twin.npz", "--config", cfg, "--quiet"], capsys)
+    assert run_cli(["export", *logs, "--npz", npz], capsys)[0] == 0
+    code, _, err = run_cli(["train", npz, "--out", tmp_path / "a.twin.npz", "--config", cfg, "--quiet"], capsys)
     assert code == 0, err
     assert twinfile.load(tmp_path / "a.twin.npz").header["data_hash"] == dataset.load([npz]).source_hash
     # MCAP logs straight into `cellrt train` (equal cycle counts: three copies of one job).
@@ -92,11 +86,11 @@ def test_export_then_train_and_train_from_logs(logs, tmp_path, capsys) -> None:
         c = tmp_path / f"job{i}.mcap"
         c.write_bytes(logs[0].read_bytes())
         copies.append(c)
-    code, _, err = _run(["train", *copies, "--out", tmp_path / "b.twin.npz", "--config", cfg, "--quiet"], capsys)
+    code, _, err = run_cli(["train", *copies, "--out", tmp_path / "b.twin.npz", "--config", cfg, "--quiet"], capsys)
     assert code == 0, err
     twin = twinfile.load(tmp_path / "b.twin.npz")
     assert twin.header["data_hash"] == dataset.load(copies).source_hash
     # Logs of different lengths: `cellrt train` refuses in one line (export truncates instead).
     if len({len(audit.audit(p)[0]["cycles"]) for p in logs}) > 1:
-        code, _, err = _run(["train", *logs, "--out", tmp_path / "c.twin.npz", "--config", cfg], capsys)
+        code, _, err = run_cli(["train", *logs, "--out", tmp_path / "c.twin.npz", "--config", cfg], capsys)
         assert code == 2 and "cycles per part" in err

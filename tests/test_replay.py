@@ -6,9 +6,9 @@ import json
 
 import msgspec
 import pytest
-from test_audit_support import ROOT, dry_run_log, edit_json, rewrite
+from test_audit_support import ROOT, dry_run_log, edit_json, rewrite, run_cli
 
-from cellrt import cli, replay
+from cellrt import replay
 from cellrt.twin import twinfile
 
 
@@ -17,14 +17,8 @@ def log():
     return dry_run_log()
 
 
-def _run(argv, capsys) -> tuple[int, str, str]:
-    code = cli.main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def test_replay_reproduces_the_toolpaths(log, capsys) -> None:
-    code, out, err = _run(["replay", log, "--json"], capsys)
+    code, out, err = run_cli(["replay", log, "--json"], capsys)
     r = json.loads(out)
     assert code == 0, r["differences"]
     assert r["identical"] and r["adapt"] is True and r["adapt_source"] == "JobMetadata.adapt"
@@ -37,7 +31,7 @@ def test_replay_reproduces_the_toolpaths(log, capsys) -> None:
         if c["replayed"]["rls_updated"]:
             assert c["b_max_diff"] <= 1e-9
     assert any(c["replayed"]["rls_updated"] for c in r["cycles"])
-    code, out, _ = _run(["replay", log], capsys)
+    code, out, _ = run_cli(["replay", log], capsys)
     assert code == 0 and "IDENTICAL" in out
 
 
@@ -54,7 +48,7 @@ def test_changed_toolpath_is_reported_with_its_cycle(log, tmp_path, capsys) -> N
             return edit_json(msg, z_mm=[v + (0.01 if i == 5 else 0.0) for i, v in enumerate(d["z_mm"])])
         return msg.data
 
-    code, out, _ = _run(["replay", rewrite(log, tmp_path / "nudged.mcap", nudge), "--json"], capsys)
+    code, out, _ = run_cli(["replay", rewrite(log, tmp_path / "nudged.mcap", nudge), "--json"], capsys)
     r = json.loads(out)
     assert code == 1 and not r["identical"]
     first = r["first_difference"]
@@ -83,7 +77,7 @@ def test_twin_with_another_hash_is_refused(log, tmp_path, capsys) -> None:
     twin = twinfile.load(ROOT / "plans/twins/default.twin.npz")
     other = tmp_path / "other.twin.npz"
     twinfile.save(other, twin.with_B(twin.B * 1.01), {"note": "not the job's twin"})
-    code, out, err = _run(["replay", log, "--twin", other], capsys)
+    code, out, err = run_cli(["replay", log, "--twin", other], capsys)
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
     assert "not the twin this job ran with" in err and "Traceback" not in err
 

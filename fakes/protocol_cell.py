@@ -21,6 +21,7 @@ from cellrt import launch, topics
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import CellrtError
 from cellrt.launch import ProcessGroup
+from fakes.cell import FakeCellConfig
 
 NOMINAL_FEED_MM_S = 10.0
 FAST_FEED_MM_S = 240.0  # `speed` 0: a 120 mm pass in half a second
@@ -87,18 +88,12 @@ occlusion_retries = 3
 
 
 @dataclass
-class ProtocolCellConfig:
-    endpoint: str
-    cell_id: str = "cell1"
-    params: dict[str, Any] = field(default_factory=dict)
-    seed: int = 0
-    coupon: int = 0
-    speed: float = 0.0
-    z_limits_mm: tuple[float, float] = (-60.0, 20.0)
+class ProtocolCellConfig(FakeCellConfig):
+    """The fake cell's settings, plus where the real drivers run and which of them."""
+
     work_dir: Path | None = None
     drivers: tuple[str, ...] = topics.DRIVERS
     arm_options: dict[str, Any] = field(default_factory=dict)
-    state_file: Path | None = None  # the world persists the strip here (resume)
 
 
 @dataclass

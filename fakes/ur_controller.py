@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from fakes.wire import accept_loop, recv_exact, serve_control_lines, serve_until
+from fakes.wire import accept_loop, close_socket, recv_exact, serve_control_lines, serve_until
 
 log = logging.getLogger("cellrt.fake.ur")
 
@@ -197,10 +197,7 @@ class Conn:
 
     def close(self) -> None:
         self.alive = False
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)
-        with contextlib.suppress(OSError):
-            self.sock.close()
+        close_socket(self.sock)
 
 
 class Controller:

@@ -34,7 +34,7 @@ import threading
 import time
 from typing import Any
 
-from fakes.wire import accept_loop, recv_exact, serve_control_lines, serve_until
+from fakes.wire import accept_loop, close_socket, recv_exact, serve_control_lines, serve_until
 
 log = logging.getLogger("cellrt.fake.vicon")
 
@@ -96,10 +96,7 @@ class Client:
 
     def close(self) -> None:
         self.alive = False
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)
-        with contextlib.suppress(OSError):
-            self.sock.close()
+        close_socket(self.sock)
 
 
 class ViconServer:

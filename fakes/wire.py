@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 from collections.abc import Callable
@@ -19,6 +20,14 @@ def recv_exact(sock: socket.socket, n: int) -> bytes | None:
             return None
         buf += chunk
     return bytes(buf)
+
+
+def close_socket(sock: socket.socket) -> None:
+    """Shut a client's socket down both ways and close it; a peer already gone is no error."""
+    with contextlib.suppress(OSError):
+        sock.shutdown(socket.SHUT_RDWR)
+    with contextlib.suppress(OSError):
+        sock.close()
 
 
 def accept_loop(listener: socket.socket, stop: threading.Event, handler: Callable[[socket.socket, object], None]) -> None:

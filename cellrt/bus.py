@@ -128,7 +128,7 @@ class BusConfig:
         listen = raw.get("listen", [router])
         if not isinstance(listen, list) or not all(isinstance(x, str) for x in listen):
             raise BadInput(f"{where}: listen", "expected a list of endpoint strings")
-        if role == "router" and not listen:  # was an IndexError traceback in `cellrt router`
+        if role == "router" and not listen:  # a router with nowhere to listen cannot start
             raise BadInput(f"{where}: listen", "the router needs at least one endpoint to listen on")
         for i, ep in enumerate(listen):
             _check_endpoint(ep, f"{where}: listen[{i}]", listen=True)
@@ -180,7 +180,7 @@ class BusConfig:
         for key, value in self.zenoh.items():
             if isinstance(value, str) and "{node}" in value:
                 value = value.replace("{node}", node or self.mode)
-            # A missing certificate was a bare exit-1 "cannot open the bus" naming neither file nor key.
+            # Name the missing certificate and its key here: zenoh itself only says it cannot open.
             if _is_file_key(key) and isinstance(value, str) and not Path(value).is_file():
                 raise BadInput(f"{where}: zenoh.{key}", f"no such file: {value}")
             settings[key] = value

@@ -1,4 +1,4 @@
-r"""The paper's design of experiments (PAPER.md: Design of experiments), as data and as a plan.
+r"""The paper's design of experiments (docs/method.md, the design of experiments), as data and as a plan.
 
 Base toolpaths
 --------------

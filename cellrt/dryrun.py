@@ -83,8 +83,8 @@ def prepare(opts: DryRunOptions) -> Prepared:
     fake = dict(plan.fake)
     seed = opts.seed if opts.seed is not None else fake.pop("seed", 0)
     fake.pop("seed", None)
-    # A seed that is no integer was a ValueError traceback; a negative one passed and killed the
-    # fake world after the processes had started. Both are bad input (tests/bad_inputs).
+    # The seed is checked before anything starts: the fake world would only fail on it after the
+    # processes are up.
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         where = "--seed" if opts.seed is not None else f"{plan.path}: fake.seed"
         raise BadInput(where, f"expected an integer >= 0, got {seed!r}")
@@ -172,8 +172,8 @@ def run_job(opts: DryRunOptions):
         finally:
             stop_cell(group)
     check_recorder(recorder, log_path, child_logs)
-    # The children's output is kept only to explain a failed recorder (above). Left behind, one
-    # directory per job piles up in the temp dir (tests/test_soak.py found it).
+    # The children's output is kept only to explain a failed recorder (above); left behind, one
+    # directory per job would pile up in the temp dir.
     shutil.rmtree(child_logs, ignore_errors=True)
     wall = time.monotonic() - t_start
     if result is None:

@@ -1,4 +1,4 @@
-"""Marker frames -> coupon frame -> midline deflection (the cell's metrology, PAPER.md: System Overview).
+"""Marker frames -> coupon frame -> midline deflection (the cell's metrology, docs/method.md, the cell and what is measured).
 
 Frames and sign convention
 --------------------------

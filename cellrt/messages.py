@@ -22,7 +22,7 @@ from msgspec import Meta, Struct
 
 from cellrt.errors import BadInput
 
-# The cell's fixed dimensions (PAPER.md: n_x = 8 trackers, n_u = 20 toolpath points, p = 5 Chebyshev terms).
+# The cell's fixed dimensions (docs/method.md: n_x = 8 trackers, n_u = 20 toolpath points, p = 5 Chebyshev terms).
 N_TRACKERS = 8
 N_TOOLPATH = 20
 N_CHEB = 5

@@ -1,4 +1,4 @@
-"""Koopman MPC for the toolpath: the condensed QP that runs in production (PAPER.md: MPC).
+"""Koopman MPC for the toolpath: the condensed QP that runs in production (docs/method.md, the planner).
 
 The problem (the paper's, plus the physical limits it leaves implicit)
 ---------------------------------------------------------------------

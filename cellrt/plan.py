@@ -168,7 +168,7 @@ def loads(text: str, where: str = "plan") -> Plan:
         _finite(raw, "", where)
     except tomllib.TOMLDecodeError as e:
         raise BadInput(where, f"not valid TOML: {e}") from None
-    except RecursionError:  # arrays nested thousands deep: was a traceback (tests/bad_inputs)
+    except RecursionError:  # arrays nested thousands deep are bad input, not a crash
         raise BadInput(where, "not valid TOML: nested too deeply") from None
     plan = convert(raw, Plan, where)
     _check(plan, where)

@@ -1,6 +1,6 @@
 """Runs one forming job: drives the cycle machine, talks to the drivers through clients.
 
-The loop (PAPER.md: MPC, Online model updating):
+The loop (docs/method.md, the planner and the online update):
     measure x_k (Vicon snapshot -> geometry.py) -> compare with the twin's prediction ->
     RLS update of B when a trigger fires -> stop if max |x_k - r| < tolerance or k = max cycles ->
     plan with the MPC from z_k = lift(x_k) -> run only the first toolpath (receding horizon)

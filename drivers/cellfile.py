@@ -10,7 +10,7 @@ The toolpath frame: a toolpath point (y, z) in mm is the TCP pose
     position = origin_m + (y / 1000) * y_axis + (z / 1000) * z_axis,  rotation = tcp_rotvec
 with y_axis and z_axis orthonormal unit vectors in the robot base (the wheel's
 rolling direction and the strip's out-of-plane direction). The TCP keeps one
-orientation during a pass: the strip moves in the y-z plane only (PAPER.md).
+orientation during a pass: the strip moves in the y-z plane only (docs/method.md).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ class ToolpathFrame(_S, kw_only=True):
 class ArmSection(_S, kw_only=True):
     host: Host
     frequency_hz: Annotated[float, Meta(ge=10, le=500)] = 500.0
-    # ur_rtde has no timeout of its own on its constructors and most calls (LIBRARIES.md): these are ours.
+    # ur_rtde has no timeout of its own on its constructors and most calls (docs/libraries.md): these are ours.
     connect_timeout_s: PosFloat = 10.0
     call_timeout_s: PosFloat = 2.0
     # No fresh robot state for this long means a frozen stream or a dead controller: a fault.

@@ -2,7 +2,7 @@
 
 Why a child process (`RtdeWorker`)
 ----------------------------------
-ur_rtde has no timeouts of its own where it matters (LIBRARIES.md, and measured against
+ur_rtde has no timeouts of its own where it matters (docs/libraries.md, and measured against
 fakes/ur_controller.py): a controller that accepts but never answers makes the interface
 constructors hang forever *holding the GIL* (every other thread of the process stops, zenoh
 callbacks included), and a controller that dies after connect leaves moveL waiting on stale

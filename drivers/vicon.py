@@ -12,7 +12,7 @@ the same: {"snapshot": Snapshot as builtins, "attempts": n, ...}.
 
 Every SDK result is checked: connect() returns ClientConnectionFailed (no exception) when nothing
 listens, and a silent server connects fine but returns NoFrame after about a second per get_frame
-(LIBRARIES.md). connect() releases the GIL, so it runs in a thread we can stop waiting for; get_frame
+(docs/libraries.md). connect() releases the GIL, so it runs in a thread we can stop waiting for; get_frame
 holds the GIL for at most that second, so each capture is bounded by frame_timeout_s per frame.
 """
 

@@ -61,8 +61,8 @@ def up(endpoint: str, cell_id: str, plan_path: str | None, seed: int, speed: flo
         plan = load(plan_path)
         params, cell_id = dict(plan.fake), plan.job.cell_id
         params.pop("speed", None)
-        # Check the plant parameters here, before anything starts: a bad [fake] table used to
-        # start the router and the drivers and then kill the plant process (exit 1, a traceback).
+        # Check the plant parameters here, before anything starts: otherwise a bad [fake] table
+        # starts the router and the drivers and only then kills the plant process.
         from fakes.plant import PlantParams
 
         PlantParams.from_dict(params, f"{plan.path}: fake")

@@ -2,7 +2,7 @@
 
     python -m fakes.ur_controller --host 127.0.0.7 [--bus EP --cell-id ID] [--frame JSON] [--pins R,F,R,F]
 
-What it speaks (LIBRARIES.md: ur-rtde 1.6.5, and ur_rtde's sources):
+What it speaks (docs/libraries.md: ur-rtde 1.6.5, and ur_rtde's sources):
 - RTDE on 30004: uint16 size + uint8 command, big-endian payload. Protocol version (V),
   controller version (v, we report 5.4: no serial-number or remote-control queries), output
   and input recipe setup (O, I: generic, from a table of variable types), start/pause (S, P),

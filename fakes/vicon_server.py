@@ -2,7 +2,7 @@
 
     python -m fakes.vicon_server --host 127.0.0.8 [--bus EP --cell-id ID | --standalone-seed N] [--rate 100]
 
-The wire (LIBRARIES.md, and the SDK's ViconCGStream* / CGStreamReaderWriter sources in the sdist):
+The wire (docs/libraries.md, and the SDK's ViconCGStream* / CGStreamReaderWriter sources in the sdist):
 TCP port 801, little-endian, nested blocks [uint32 enum][uint32 length][body]; a packet is one
 block of enum Objects (0x1a2b0001) holding object blocks. Strings and vectors are a uint32 count
 then the items; fixed arrays are the items alone. The server speaks first: an ObjectEnums packet

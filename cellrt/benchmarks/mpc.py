@@ -108,7 +108,7 @@ def _system(rng: np.random.Generator) -> dict:
 
 
 def _rls(b: np.ndarray, p_cov: np.ndarray, u: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's RLS step on B (PAPER.md): regressor u~ (5), residual e = z* - A z."""
+    """The paper's RLS step on B (docs/method.md): regressor u~ (5), residual e = z* - A z."""
     pu = p_cov @ u
     denom = RLS_LAMBDA + u @ pu
     k = pu / denom

@@ -1,4 +1,4 @@
-"""Toolpaths as Chebyshev polynomials of the first kind, T0..T4 (PAPER.md: Reduction).
+"""Toolpaths as Chebyshev polynomials of the first kind, T0..T4 (docs/method.md, reduction).
 
 A toolpath is z (mm) at 20 points y in 0..120 mm. y maps linearly onto s in [-1, 1]
 (s = -1 at the start of the path, where the strip first meets the wheel). The

@@ -99,7 +99,7 @@ def load_npz(path: Path) -> Dataset:
         raise BadInput(where, f"unreadable npz: {e}") from None
     except (zipfile.BadZipFile, OSError, EOFError) as e:
         raise BadInput(where, f"not an npz file ({e})") from None
-    except MemoryError:  # a tampered .npy header can declare any shape: was a traceback
+    except MemoryError:  # a tampered .npy header can declare any shape: bad input, not a crash
         raise BadInput(where, "unreadable npz: an array declares a size beyond memory") from None
     for name, a in (("X", X), ("U", U)):
         if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):

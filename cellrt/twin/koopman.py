@@ -1,4 +1,4 @@
-"""Deep Koopman operator with control, trained with torch (PAPER.md: POD-based Deep Koopman Operator).
+"""Deep Koopman operator with control, trained with torch (docs/method.md, the deep Koopman twin).
 
 Only `cellrt train` (and tests/benchmarks) import this module: it imports torch at the
 top, and importing torch costs about a second. The runtime uses the numpy mirror in
@@ -39,7 +39,7 @@ the 2-core dev box (paper-size model, 75 x 6 parts, 200 epochs, lagged stability
 1 thread 6.2 s, 2 threads 4.8 s on an idle box, but with one other busy process on the
 box (the normal case here: other engineers, CI, a running cell) 1 thread 6.1 s and
 2 threads 31 s — torch's second thread waits on a core it cannot get. With exact
-eigvals LIBRARIES.md found 2 threads slower even on an idle box. Results are
+eigvals we measured 2 threads slower even on an idle box. Results are
 deterministic for a given seed and thread count (the thread count changes summation order).
 """
 

@@ -1,4 +1,4 @@
-"""PCA (proper orthogonal decomposition) of deflection snapshots (PAPER.md: Reduction).
+"""PCA (proper orthogonal decomposition) of deflection snapshots (docs/method.md, reduction).
 
 A snapshot is the strip's midline deflection at the 8 trackers (mm). The PCA is
 fitted by an SVD of the *centred* snapshot matrix; the mean is kept explicitly

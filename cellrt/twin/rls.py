@@ -1,4 +1,4 @@
-"""Online update of the Koopman control matrix B by recursive least squares (PAPER.md: RLS).
+"""Online update of the Koopman control matrix B by recursive least squares (docs/method.md, the online update).
 
 A stays fixed; with e_k = z*_{k+1} - A z_k (z* = lift of the *measured* next shape),
 B is the multi-output regression e_k = B u_k + eps, with u the Chebyshev

@@ -61,7 +61,7 @@ class LossWeights(Struct, kw_only=True, forbid_unknown_fields=True):
 
 
 class TrainConfig(Struct, kw_only=True, forbid_unknown_fields=True):
-    """Every training hyperparameter; defaults are the paper's (PAPER.md), except where noted."""
+    """Every training hyperparameter; defaults are the paper's (docs/method.md), except where noted."""
 
     n_modes: Annotated[int, Meta(ge=1, le=8)] = 4
     # Uncentred POD by default: z' = A z + B u has no affine term, and x = 0, u = 0 is the

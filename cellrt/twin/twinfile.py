@@ -133,7 +133,7 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise BadInput(where, f"not a twin file: {e}") from None
     except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
         raise BadInput(where, f"not a twin file (unreadable npz: {e})") from None
-    except MemoryError:  # a tampered .npy header can declare any shape: was a traceback
+    except MemoryError:  # a tampered .npy header can declare any shape: bad input, not a crash
         raise BadInput(where, "not a twin file (an array declares a size beyond memory)") from None
 
 

@@ -348,7 +348,7 @@ def _tw_pickled_a(p, raw, head):
 
 
 def _tw_huge_shape(p, raw, head):
-    """A tiny member whose .npy header declares 10^11 floats (was a MemoryError traceback)."""
+    """A tiny member whose .npy header declares 10^11 floats (bad input, not a MemoryError)."""
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.zeros(3))
     bomb = buf.getvalue().replace(b"(3,)", b"(100000000000,)")

@@ -214,13 +214,18 @@ class DriverNode:
                 self.backend.close()
 
 
-def run_node(bus: Bus, make_backend: Callable[[DriverNode | None], Backend], **kw: Any) -> int:
+def make_node(bus: Bus, make_backend: Callable[[DriverNode], Backend], **kw: Any) -> DriverNode:
+    """A node with its backend; the backend is made after the node because it may need the node's stop event."""
+    node = DriverNode(bus, _Deferred(), **kw)
+    node.backend = make_backend(node)
+    node._actions = node.backend.actions()
+    return node
+
+
+def run_node(bus: Bus, make_backend: Callable[[DriverNode], Backend], **kw: Any) -> int:
     """The main of a driver process: open the bus, serve until SIGTERM/SIGINT, always close."""
     with terminate_on_signals() as stop, bus:
-        node = DriverNode(bus, _Deferred(), **kw)
-        node.backend = make_backend(node)
-        node._actions = node.backend.actions()
-        node.serve_forever(stop)
+        make_node(bus, make_backend, **kw).serve_forever(stop)
     return 0
 
 

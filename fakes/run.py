@@ -11,7 +11,7 @@ from pathlib import Path
 from cellrt import topics
 from cellrt.bus import Bus, BusConfig, terminate_on_signals
 from cellrt.log import setup_logging
-from drivers.node import run_node
+from drivers.node import DriverNode, make_node
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,14 +39,23 @@ def main(argv: list[str] | None = None) -> int:
             state = Path(a.state_file) if a.state_file else None
             serve(bus, World(params, a.seed, a.coupon, state), stop)
         return 0
+    with terminate_on_signals() as stop, bus:
+        fake_node(a.node, bus, a.speed, (a.z_min, a.z_max)).serve_forever(stop)
+    return 0
+
+
+def fake_node(kind: str, bus: Bus, speed: float, z_limits_mm: tuple[float, float]) -> DriverNode:
+    """The fake arm, Vicon or gripper driver node on `bus` (a process's own, or an in-process loopback)."""
     from fakes.backends import FakeArm, FakeGripper, FakeVicon
 
-    if a.node == "arm":
-        return run_node(bus, lambda n: FakeArm(n, bus, a.speed, (a.z_min, a.z_max)), state_topic=topics.ARM_STATE,
-                        state_period_s=0.02)
-    if a.node == "vicon":
-        return run_node(bus, lambda n: FakeVicon(n, bus, a.speed), state_topic=topics.VICON_FRAME, state_period_s=0.1)
-    return run_node(bus, lambda n: FakeGripper(n, bus, a.speed), state_topic=topics.GRIPPER_STATE, state_period_s=0.1)
+    if kind == "arm":
+        return make_node(bus, lambda n: FakeArm(n, bus, speed, z_limits_mm), state_topic=topics.ARM_STATE,
+                         state_period_s=0.02)
+    if kind == "vicon":
+        return make_node(bus, lambda n: FakeVicon(n, bus, speed), state_topic=topics.VICON_FRAME, state_period_s=0.1)
+    if kind == "gripper":
+        return make_node(bus, lambda n: FakeGripper(n, bus, speed), state_topic=topics.GRIPPER_STATE, state_period_s=0.1)
+    raise ValueError(f"no fake driver {kind!r}")
 
 
 if __name__ == "__main__":

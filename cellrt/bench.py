@@ -30,12 +30,17 @@ BENCHMARKS: dict[str, str] = {
     "drivers": "cellrt.benchmarks.drivers",
     "faults": "cellrt.benchmarks.faults",
     "soak": "cellrt.benchmarks.soak",
+    "forming": "cellrt.benchmarks.forming",
 }
+
+
+# Run only when named in --only: hundreds of whole dry runs (tens of minutes), not part of a full run.
+ON_REQUEST = frozenset({"forming"})
 
 
 def select(only: str | None) -> list[str]:
     if not only:
-        return list(BENCHMARKS)
+        return [n for n in BENCHMARKS if n not in ON_REQUEST]
     names = [n.strip() for n in only.split(",") if n.strip()]
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:

@@ -13,7 +13,7 @@ Integrity (each failure is one line in `problems`):
   transition starts where the previous one ended, and every whole cycle passed every state
   of `machine.CYCLE_STATES` in order (a pause before `home` is allowed);
 - toolpaths: every applied toolpath passes the runtime's own check against the plan's
-  envelope (`drivers.safety.toolpath_problem`);
+  envelope (`cellrt.safety.toolpath_problem`);
 - sequence numbers: per channel, the MCAP sequence runs 0, 1, 2, ... without a gap, and the
   runtime's command sequence numbers grow by one;
 - the recorder reported no dropped samples.
@@ -279,8 +279,8 @@ def _segments(dests: list[str]) -> tuple[list[str], list[list[str]]]:
 
 def envelope_problems(log: JobLog, plan: Any) -> list[str]:
     """Every applied toolpath against the plan's envelope, with the runtime's own check."""
+    from cellrt.safety import toolpath_problem
     from cellrt.twin import chebyshev
-    from drivers.safety import toolpath_problem
 
     paths: dict[int, m.Toolpath] = dict(log.toolpaths)
     for k, rec in log.cycles.items():

@@ -35,10 +35,10 @@ from cellrt.machine import CycleModel, build
 from cellrt.mpc import CondensedMpc, MpcError, MpcLimits, MpcWeights
 from cellrt.plan import Plan
 from cellrt.resume import ResumePoint
+from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev
 from cellrt.twin.lift import Twin
 from cellrt.twin.rls import Rls, RlsConfig, decide
-from drivers.safety import toolpath_problem
 
 log = logging.getLogger("cellrt.runtime")
 

@@ -100,15 +100,15 @@ class ArmClient(DeviceClient):
 
     def run_toolpath(self, toolpath: m.Toolpath, timeout_s: float, force_limit_n: float, direction: str) -> dict[str, Any]:
         """One pass along the toolpath: `forward` (stream) or `return`."""
-        args = {"force_limit_n": force_limit_n, "pass": direction}
-        return self.cmd.send(self.node, c.ARM_RUN_TOOLPATH, timeout_s, toolpath=toolpath, **args).result
+        args = c.RunToolpathArgs(pass_=direction, force_limit_n=force_limit_n)
+        return self.cmd.send(self.node, c.ARM_RUN_TOOLPATH, timeout_s, toolpath=toolpath, **c.to_wire(args)).result
 
 
 class ViconClient(DeviceClient):
     node = topics.VICON
 
     def capture(self, frames: int, timeout_s: float) -> m.Snapshot:
-        rep = self.cmd.send(self.node, c.VICON_CAPTURE, timeout_s, frames=frames)
+        rep = self.cmd.send(self.node, c.VICON_CAPTURE, timeout_s, **c.to_wire(c.CaptureArgs(frames=frames)))
         try:
             return msgspec.convert(rep.result.get("snapshot"), m.Snapshot)
         except msgspec.ValidationError as e:
@@ -119,7 +119,7 @@ class GripperClient(DeviceClient):
     node = topics.GRIPPER
 
     def grip(self, end: str, timeout_s: float) -> dict[str, Any]:
-        return self.cmd.send(self.node, c.GRIP, timeout_s, end=end).result
+        return self.cmd.send(self.node, c.GRIP, timeout_s, **c.to_wire(c.GripperArgs(end=end))).result
 
     def release(self, end: str, timeout_s: float) -> dict[str, Any]:
-        return self.cmd.send(self.node, c.RELEASE, timeout_s, end=end).result
+        return self.cmd.send(self.node, c.RELEASE, timeout_s, **c.to_wire(c.GripperArgs(end=end))).result

@@ -22,7 +22,7 @@ from cellrt import contracts as c
 from cellrt import messages as m
 from cellrt import topics
 from drivers.cellfile import CellFile
-from drivers.node import Action, ActionError, DriverNode, Refused
+from drivers.node import Action, ActionError, DriverNode
 from drivers.ur import S_DI, S_DO, Monitor, RtdeWorker, WorkerError
 
 log = logging.getLogger("cellrt.driver.gripper")
@@ -91,9 +91,7 @@ class UrGripper:
         return (bool(di >> self.cfg.reference_input & 1) == high, bool(di >> self.cfg.free_input & 1) == high)
 
     def _set(self, cmd: m.Command, close: bool) -> dict[str, Any]:
-        end = str(cmd.args.get("end", c.END_BOTH))
-        if end not in c.ENDS:
-            raise Refused(f"end must be one of {', '.join(c.ENDS)}, got {end!r}")
+        end = c.args_of(cmd).end
         problem = self.monitor.check()
         if self.worker is None or not self.worker.alive or problem:
             self.connect(force=True)

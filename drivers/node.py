@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from cellrt import contracts as c
 from cellrt import messages as m
 from cellrt import topics
 from cellrt.bus import Bus, terminate_on_signals
@@ -153,6 +154,11 @@ class DriverNode:
         action = self._actions.get(cmd.action)
         if action is None:
             return self._reply(cmd, "refused", f"unknown action {cmd.action!r} (known: {', '.join(sorted(self._actions))})")
+        if cmd.action in c.ARGS:  # a device action: the contract's check, the same for every backend behind it
+            try:
+                c.args_of(cmd)
+            except c.BadArgs as e:
+                return self._reply(cmd, "refused", str(e))
         if not self._motion.acquire(blocking=False):
             return self._reply(cmd, "refused", f"busy with {self._busy}")
         try:
@@ -162,7 +168,7 @@ class DriverNode:
             if self._stopped.is_set():
                 return self._reply(cmd, "failed", "stopped")
             return self._reply(cmd, "done", result=result)
-        except Refused as e:
+        except (Refused, c.BadArgs) as e:
             return self._reply(cmd, "refused", str(e))
         except ActionError as e:
             return self._reply(cmd, "failed", str(e))

@@ -725,14 +725,10 @@ class UrArm:
         if tp is None:
             raise Refused("run_toolpath needs a toolpath")
         a = self.cfg
+        args: c.RunToolpathArgs = c.args_of(cmd)
         check_toolpath(tp, a.z_min_mm, a.z_max_mm)  # defence in depth: the runtime checked the plan's envelope
-        direction = str(cmd.args.get("pass", "forward"))
-        if direction not in ("forward", "return"):
-            raise Refused(f"pass must be 'forward' or 'return', got {direction!r}")
-        limit = float(cmd.args.get("force_limit_n", a.force_limit_n))
-        if not (math.isfinite(limit) and limit > 0):
-            raise Refused(f"force_limit_n must be a positive number, got {limit!r}")
-        limit = min(limit, a.force_limit_n)
+        direction = args.pass_
+        limit = min(args.force_limit_n if args.force_limit_n is not None else a.force_limit_n, a.force_limit_n)
         poses = self.pass_poses(tp, direction)
         w = self._ready()
         gen = self._gen(w)

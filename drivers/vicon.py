@@ -151,9 +151,9 @@ class ViconBackend:
 
     def capture(self, cmd: m.Command) -> dict[str, Any]:
         cfg: ViconSection = self.cfg
-        k = cmd.args.get("frames", 10)
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= cfg.max_frames:
-            raise Refused(f"frames must be an integer 1..{cfg.max_frames}, got {k!r}")
+        k = c.args_of(cmd).frames
+        if k > cfg.max_frames:  # the contract allows up to MAX_FRAMES; this cell file asks for fewer
+            raise Refused(f"frames: this cell's Vicon averages at most {cfg.max_frames} frames (vicon.max_frames), got {k}")
         with self._lock:
             if self.client is None:
                 self.connect()

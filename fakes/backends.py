@@ -71,11 +71,10 @@ class FakeArm:
         tp = cmd.toolpath
         if tp is None:
             raise Refused("run_toolpath needs a toolpath")
+        args: c.RunToolpathArgs = c.args_of(cmd)
         check_toolpath(tp, *self.z_limits_mm)  # defence in depth: the runtime checked it too
-        direction = str(cmd.args.get("pass", "forward"))
-        if direction not in ("forward", "return"):
-            raise Refused(f"pass must be 'forward' or 'return', got {direction!r}")
-        limit = float(cmd.args.get("force_limit_n", 1e9))
+        direction = args.pass_
+        limit = args.force_limit_n if args.force_limit_n is not None else 1e9
         z = np.asarray(tp.z_mm)
         y = np.asarray(tp.y_mm)
         order = range(len(z)) if direction == "forward" else range(len(z) - 1, -1, -1)
@@ -133,9 +132,7 @@ class FakeVicon:
         return {c.VICON_CAPTURE: self.capture}
 
     def capture(self, cmd: m.Command) -> dict[str, Any]:
-        k = int(cmd.args.get("frames", 10))
-        if not 1 <= k <= 1000:
-            raise Refused(f"frames must be 1..1000, got {k}")
+        k = c.args_of(cmd).frames
         needed = set(geometry.DEFAULT_LAYOUT.labels)
         tries = 0
         for tries in range(1, self.retries + 2):  # noqa: B007 - reported after the loop
@@ -190,9 +187,7 @@ class FakeGripper:
         return {c.GRIP: self.grip, c.RELEASE: self.release}
 
     def _set(self, cmd: m.Command, closed: bool) -> dict[str, Any]:
-        end = str(cmd.args.get("end", c.END_BOTH))
-        if end not in c.ENDS:
-            raise Refused(f"end must be one of {', '.join(c.ENDS)}, got {end!r}")
+        end = c.args_of(cmd).end
         ref = closed if end in (c.END_REFERENCE, c.END_BOTH) else self.reference_closed
         free = closed if end in (c.END_FREE, c.END_BOTH) else self.free_closed
         _sleep(self.node, GRIP_S / self.speed if self.speed > 0 else 0.0)

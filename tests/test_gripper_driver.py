@@ -9,8 +9,9 @@ import rtde_io  # noqa: F401 - these tests need the real library: a missing one 
 from test_protocol_fakes import cell, fake_ur
 
 from cellrt import messages as m
+from cellrt.contracts import BadArgs
 from drivers.gripper import UrGripper
-from drivers.node import ActionError, Refused
+from drivers.node import ActionError
 
 
 def command(action: str, end: str) -> m.Command:
@@ -28,7 +29,7 @@ def test_grip_and_release_are_confirmed_by_the_inputs():
             assert ur.status()["do"] == 0b01
             st = g.state()
             assert st.reference_closed and not st.free_closed and st.ok
-            with pytest.raises(Refused, match="end must be one of"):
+            with pytest.raises(BadArgs, match="Invalid enum value 'middle' - at `\\$.end`"):
                 g.grip(command("grip", "middle"))
             # A gripper whose sensors do not follow is an error within the confirm deadline.
             ur("gripper_stuck")

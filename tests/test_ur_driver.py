@@ -12,6 +12,7 @@ import rtde_receive  # noqa: F401
 from test_protocol_fakes import cell, fake_ur
 
 from cellrt import messages as m
+from cellrt.contracts import BadArgs
 from cellrt.twin import chebyshev
 from drivers.node import ActionError, Refused
 from drivers.ur import UrArm
@@ -80,7 +81,7 @@ def test_envelope_and_arguments_are_checked_in_the_driver(arm):
     backend, ur, _ = arm
     with pytest.raises(Refused, match="leaves the envelope"):
         backend.run_toolpath(command(toolpath(-80.0)))
-    with pytest.raises(Refused, match="pass must be"):
+    with pytest.raises(BadArgs, match="Invalid enum value 'sideways' - at `\\$.pass`"):
         backend.run_toolpath(command(toolpath(-10.0), "sideways"))
     with pytest.raises(Refused, match="needs a toolpath"):
         backend.run_toolpath(command(None))

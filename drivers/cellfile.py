@@ -67,6 +67,15 @@ class ArmSection(_S, kw_only=True):
     call_timeout_s: PosFloat = 2.0
     # No fresh robot state for this long means a frozen stream or a dead controller: a fault.
     stale_state_s: PosFloat = 0.25
+    # While streaming, servoL is sent only on fresh state: a state older than this (1.5 periods at
+    # 500 Hz) stops the stream at that cycle, before the next servoL goes out on blind data.
+    servo_stale_s: Annotated[float, Meta(gt=0, le=0.1)] = 0.003
+    # A force or pose reading identical for this long while the TCP is commanded to move is a stuck
+    # sensor or a stuck state: a real UR's estimated TCP force never repeats that long.
+    stuck_sensor_s: Annotated[float, Meta(ge=0.01, le=2.0)] = 0.1
+    # ur_rtde's RTDE watchdog: the controller stops the program when the driver's heartbeat (every
+    # command, or kickWatchdog) is slower than this, so a dead or hung driver cannot leave it moving.
+    watchdog_hz: Annotated[float, Meta(ge=2, le=250)] = 10.0
     home_pose: Pose6
     home_speed_m_s: Annotated[float, Meta(gt=0, le=0.5)] = 0.05
     home_acceleration_m_s2: Annotated[float, Meta(gt=0, le=2.0)] = 0.3

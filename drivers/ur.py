@@ -60,6 +60,7 @@ from cellrt import topics
 from drivers.cellfile import CellFile
 from drivers.node import Action, ActionError, DriverNode, Refused
 from drivers.safety import check_toolpath
+from drivers.stream_watch import StreamWatch
 
 log = logging.getLogger("cellrt.driver.ur")
 
@@ -92,10 +93,11 @@ class _Shared:
     stop_gen: Any  # mp.Value('q', lock=False): bumped by every stop request
 
 
-def _worker_main(conn: Connection, shared: _Shared, host: str, frequency: float, control: bool, io: bool) -> None:
+def _worker_main(conn: Connection, shared: _Shared, host: str, frequency: float, control: bool, io: bool,
+                 watchdog_hz: float = 0.0) -> None:
     """The child: owns the ur_rtde interfaces, answers one call at a time, publishes state."""
     try:
-        session = _RtdeSession(shared, host, frequency, control, io)
+        session = _RtdeSession(shared, host, frequency, control, io, watchdog_hz)
     except BaseException as e:  # ImportError, RuntimeError('Could not connect ...'), logic_error ...
         conn.send(("error", _one_line(e)))
         return
@@ -139,7 +141,8 @@ def _one_line(e: BaseException) -> str:
 class _RtdeSession:
     """In the child: the interfaces, the state publisher and the motion loops."""
 
-    def __init__(self, shared: _Shared, host: str, frequency: float, control: bool, io: bool) -> None:
+    def __init__(self, shared: _Shared, host: str, frequency: float, control: bool, io: bool,
+                 watchdog_hz: float = 0.0) -> None:
         import rtde_receive  # imported here: the driver process itself never loads ur_rtde
 
         self.shared = shared
@@ -151,6 +154,12 @@ class _RtdeSession:
             import rtde_control
 
             self.c = rtde_control.RTDEControlInterface(host, frequency)
+            # The controller enforces our heartbeat from here on: every command writes the watched
+            # register, and publish() kicks it while no command is going out (idle, moveL polling).
+            if watchdog_hz > 0 and not self.c.setWatchdog(watchdog_hz):
+                raise RuntimeError("the controller refused to set the RTDE watchdog")
+        self.kick_every_s = min(0.02, 0.25 / watchdog_hz) if watchdog_hz > 0 else 0.0
+        self.kicked_at = 0.0
         if io:
             import rtde_io
 
@@ -164,6 +173,10 @@ class _RtdeSession:
     def publish(self) -> None:
         r, c, s = self.r, self.c, self.shared.state
         with self.lock:
+            if self.kick_every_s and not self.servoing and time.monotonic() - self.kicked_at > self.kick_every_s:
+                assert c is not None
+                c.kickWatchdog()
+                self.kicked_at = time.monotonic()
             connected = r.isConnected() and (c is None or c.isConnected())
             vals = [time.time(), r.getTimestamp(), 1.0 if connected else 0.0, r.getRobotMode(), r.getSafetyMode(),
                     r.getRuntimeState(), r.getSafetyStatusBits(), r.getActualDigitalInputBits(),
@@ -289,8 +302,12 @@ class _RtdeSession:
 
     def op_servo_path(self, poses: list[list[float]], gen: int, lookahead: float, gain: float, force_limit: float,
                       tolerance_m: float, settle_s: float, deceleration: float, timing: str = "absolute",
-                      rt_priority: int = 0) -> dict[str, Any]:
+                      rt_priority: int = 0, stale_s: float = 0.003, stuck_s: float = 0.1) -> dict[str, Any]:
         """Stream poses with servoL at the controller's rate, checking stop, safety and force every cycle.
+
+        Each cycle reads the state first and sends its servoL only if that state is fresh and alive
+        (drivers/stream_watch.py): a state older than stale_s ends the stream at that cycle, so no
+        servoL goes out more than one period after the state went stale.
 
         timing "ur_rtde": initPeriod/waitPeriod (each cycle waits dt from its own start, the end of the
         wait a busy spin); "absolute": sleep until t0 + i*dt (no drift, no spin: on a small loaded machine
@@ -304,6 +321,8 @@ class _RtdeSession:
         t0 = time.monotonic()
         realtime = _realtime(rt_priority)
         self.servoing = self.streaming = True
+        watch = StreamWatch(stale_s, stuck_s)
+        blind_end = False
         t_next = time.perf_counter()
         try:
             for i, pose in enumerate(poses):
@@ -317,9 +336,6 @@ class _RtdeSession:
                     t_cycle = None
                 else:
                     t_cycle = c.initPeriod()
-                starts.append(time.perf_counter())
-                with self.lock:
-                    ok = c.servoL(pose, 0.5, 0.5, self.dt, lookahead, gain)
                 if i % 10 == 0:
                     self.publish()
                 else:
@@ -327,13 +343,23 @@ class _RtdeSession:
                 fx, fy, fz = s[S_FORCE:S_FORCE + 3]
                 f = math.sqrt(fx * fx + fy * fy + fz * fz)
                 peak = max(peak, f)
+                blind = watch.update(time.perf_counter(), s[S_STAMP], s[S_FORCE:S_FORCE + 6], s[S_POSE:S_POSE + 6], pose)
                 if self._stopped(gen):
                     ended = "stopped"
+                elif blind:
+                    ended = f"{blind} at sample {i}/{len(poses)}: streaming stopped, arm stopped"
+                    blind_end = True
                 elif f > force_limit:
                     ended = f"TCP force {f:.0f} N over the limit {force_limit:.0f} N at sample {i}/{len(poses)}: arm stopped"
-                elif not ok or i % 5 == 0:
-                    ended = self._explained(self._safety_problem() or ("" if ok else "the controller refused servoL"))
+                elif i % 5 == 0:
+                    ended = self._explained(self._safety_problem())
                 if ended:
+                    break
+                starts.append(time.perf_counter())
+                with self.lock:
+                    ok = c.servoL(pose, 0.5, 0.5, self.dt, lookahead, gain)
+                if not ok:
+                    ended = self._explained(self._safety_problem() or "the controller refused servoL")
                     break
                 if t_cycle is not None:
                     c.waitPeriod(t_cycle)
@@ -349,20 +375,32 @@ class _RtdeSession:
                         ended = "stopped"
                         break
                     t_cycle = c.initPeriod()
-                    with self.lock:
-                        c.servoL(poses[-1], 0.5, 0.5, self.dt, lookahead, gain)
                     self.publish()
-                    ended = self._explained(self._safety_problem())
+                    blind = watch.update(time.perf_counter(), s[S_STAMP], s[S_FORCE:S_FORCE + 6],
+                                         s[S_POSE:S_POSE + 6], poses[-1])
+                    blind_end = bool(blind)
+                    ended = f"{blind} while settling: streaming stopped, arm stopped" if blind else \
+                        self._explained(self._safety_problem())
                     if ended:
                         break
+                    with self.lock:
+                        c.servoL(poses[-1], 0.5, 0.5, self.dt, lookahead, gain)
                     c.waitPeriod(t_cycle)
         finally:
             self.streaming = False
-            self._halt(deceleration)
+            if blind_end:
+                # ur_rtde's servoStop/stopL wait for the controller's answer on the very state stream that
+                # went quiet: the driver stops the program through the dashboard instead, and this session
+                # stops its heartbeat, so the controller's watchdog stops the program even if that fails.
+                self.servoing = False
+                self.kick_every_s = 0.0
+            else:
+                self._halt(deceleration)
             if realtime:
                 _realtime(0)
         periods = np.diff(starts) * 1e3 if len(starts) > 2 else np.array([self.dt * 1e3])
-        return {"ended": ended, "points": len(starts), "max_force_n": peak, "duration_s": time.monotonic() - t0,
+        return {"ended": ended, "blind": blind_end, "points": len(starts), "max_force_n": peak,
+                "duration_s": time.monotonic() - t0,
                 "period_p50_ms": float(np.percentile(periods, 50)), "period_p99_ms": float(np.percentile(periods, 99)),
                 "realtime": realtime, "timing": timing}
 
@@ -391,8 +429,9 @@ class _RtdeSession:
 class RtdeWorker:
     """The driver's handle on one child: start with a deadline, call with deadlines, kill."""
 
-    def __init__(self, host: str, frequency: float, control: bool, io: bool) -> None:
+    def __init__(self, host: str, frequency: float, control: bool, io: bool, watchdog_hz: float = 0.0) -> None:
         self.host, self.frequency, self.control, self.io = host, frequency, control, io
+        self.watchdog_hz = watchdog_hz
         ctx = mp.get_context("spawn")  # never fork a process that has zenoh threads
         self.shared = _Shared(ctx.Array("d", S_LEN, lock=False), ctx.Value("q", 0, lock=False))
         self._ctx = ctx
@@ -410,7 +449,8 @@ class RtdeWorker:
         t0 = time.monotonic()
         parent, child = self._ctx.Pipe()
         self._proc = self._ctx.Process(
-            target=_worker_main, args=(child, self.shared, self.host, self.frequency, self.control, self.io),
+            target=_worker_main,
+            args=(child, self.shared, self.host, self.frequency, self.control, self.io, self.watchdog_hz),
             name=f"ur_rtde {self.host}", daemon=True,
         )
         self._proc.start()
@@ -497,6 +537,9 @@ class RtdeWorker:
 def _explain_connect(host: str, reason: str) -> str:
     if "ModuleNotFoundError" in reason or "ImportError" in reason:
         return f"ur_rtde is not installed ({reason}): pip install '.[cell]'"
+    if "remote control" in reason:
+        return (f"the UR at {host} is in local control: switch it to Remote Control on the teach pendant "
+                "(the icon at the top right), then connect again")
     if "Could not connect" in reason:
         return f"cannot reach the UR controller at {host} (nothing answers on port 30004: wrong address or robot off)"
     if "End of file" in reason or "reset by peer" in reason:
@@ -640,7 +683,7 @@ class UrArm:
             old, self.worker = self.worker, None
             if old is not None:
                 old.kill()
-            w = RtdeWorker(self.cfg.host, self.cfg.frequency_hz, control=True, io=False)
+            w = RtdeWorker(self.cfg.host, self.cfg.frequency_hz, control=True, io=False, watchdog_hz=self.cfg.watchdog_hz)
             try:
                 self.connect_s = w.start(self.cfg.connect_timeout_s)
             except WorkerError as e:
@@ -749,8 +792,13 @@ class UrArm:
         res = self._call(w, "servo_path", expected * 1.5 + settle + 2.0, poses=poses, gen=gen,
                          lookahead=a.servo_lookahead_s, gain=a.servo_gain, force_limit=limit,
                          tolerance_m=a.settle_tolerance_mm / 1000.0, settle_s=settle,
-                         deceleration=a.stop_deceleration_m_s2, timing=a.servo_timing, rt_priority=a.rt_priority)
+                         deceleration=a.stop_deceleration_m_s2, timing=a.servo_timing, rt_priority=a.rt_priority,
+                         stale_s=a.servo_stale_s, stuck_s=a.stuck_sensor_s)
         self.last_stream = res
+        if res.get("blind"):
+            why = dashboard_stop(a.host)
+            if why:
+                log.error("stop through the dashboard after a blind stream failed: %s", why)
         if res["ended"]:
             raise ActionError(f"{direction} pass: {self._why(res['ended'])}")
         return {"points": len(tp.z_mm), "max_force_n": res["max_force_n"], "duration_s": res["duration_s"],

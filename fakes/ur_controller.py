@@ -4,7 +4,8 @@
 
 What it speaks (docs/libraries.md: ur-rtde 1.6.5, and ur_rtde's sources):
 - RTDE on 30004: uint16 size + uint8 command, big-endian payload. Protocol version (V),
-  controller version (v, we report 5.4: no serial-number or remote-control queries), output
+  controller version (v, we report a current 5.23 by default, so ur_rtde asks the dashboard for
+  remote control and the serial number as it does on a real arm; --version picks another), output
   and input recipe setup (O, I: generic, from a table of variable types), start/pause (S, P),
   data packages (U) both ways. Outputs stream at the controller's 500 Hz (or the recipe's
   divisor of it) to every started connection; inputs write the controller's registers and
@@ -17,8 +18,16 @@ What it speaks (docs/libraries.md: ur-rtde 1.6.5, and ur_rtde's sources):
   when finished (a synchronous moveL when the TCP arrives), cleared by a 0.
 - The dashboard on 29999 (a few text commands; ur_rtde 1.6.5 only asks it on PolyScope >= 10).
 - A control port (default 30010) of ours, one text command per line, for fault injection and
-  statistics: `pstop`, `estop`, `clear`, `drop`, `restore`, `freeze`, `unfreeze`, `silent`,
-  `force N`, `status` (one JSON line), `servo_periods` (JSON list of ms between servoL packages).
+  statistics: `pstop`, `estop`, `clear`, `drop`, `restore`, `freeze` / `unfreeze` (the whole controller
+  hangs), `freeze_state` / `freeze_state off` (only the state stream stops; commands are still taken),
+  `after_freeze` (JSON: ms from freeze_state to the last servoL and to the first stop command),
+  `remote off` / `remote on` (remote control on the pendant), `stuck force` / `stuck pose` / `stuck off`
+  (that reading stays as it is), `silent`, `force N`, `status` (one JSON line), `servo_periods`
+  (JSON list of ms between servoL packages).
+- The RTDE watchdog: ur_rtde's setWatchdog (command 35, min frequency in input double 0) arms it;
+  from then on input_int_register_0 must be written at least that often (every command and every
+  kickWatchdog writes it) or the program stops, as rtde_set_watchdog does on the robot.
+- The arm starts away from home (START_OFFSET_M), and its TCP force carries sensor noise.
 
 The arm: the TCP follows moveL / servoL / speedL targets at bounded speed (no dynamics);
 joints are a fixed linear map of the pose (enough for moveJ and for the state to look alive).
@@ -62,7 +71,13 @@ SCRIPT_PORT = 30003
 DASHBOARD_PORT = 29999
 CONTROL_PORT = 30010
 PERIOD_S = 0.002  # 500 Hz, an e-Series controller
-VERSION = (5, 4, 0, 0)
+# A current PolyScope 5: ur_rtde asks the dashboard whether remote control is on (5.6 and later) and
+# for the serial number, and chooses its register layout and variables by this version.
+VERSION = (5, 23, 0, 12345)
+# Where the TCP is when the controller starts (m, relative to the toolpath frame's origin): away from
+# home, as a real arm is after the operator jogged it, so the first home is a real motion.
+START_OFFSET_M = (0.05, 0.08, 0.10)
+FORCE_NOISE_N = 0.5  # a real UR's TCP force is estimated from joint currents: never two readings alike
 
 # RTDE commands
 VERSION_CMD, CONTROLLER_VERSION, OUTPUTS, INPUTS, START, PAUSE, DATA, MESSAGE = 86, 118, 79, 73, 83, 80, 85, 77
@@ -202,13 +217,17 @@ class Conn:
 
 class Controller:
     def __init__(self, host: str, frame: Frame, pins: Pins, plant: Any = None, control_port: int = CONTROL_PORT,
-                 max_speed_m_s: float = 1.0) -> None:
+                 max_speed_m_s: float = 1.0, version: tuple[int, int, int, int] = VERSION,
+                 start_offset_m: tuple[float, float, float] = START_OFFSET_M, force_noise_n: float = FORCE_NOISE_N,
+                 seed: int = 0) -> None:
         self.host, self.frame, self.pins, self.plant = host, frame, pins, plant
         self.control_port = control_port
         self.max_speed = max_speed_m_s
+        self.version = version
+        self.remote_control = True
         self.lock = threading.RLock()
         self.t0 = time.monotonic()
-        self.pose = np.array([*frame.origin_m, 0.0, math.pi, 0.0])
+        self.pose = np.array([*(frame.origin_m + np.asarray(start_offset_m)), 0.0, math.pi, 0.0])
         self.target = self.pose.copy()
         self.velocity = np.zeros(6)
         self.speed = 0.0  # bound of the current motion (m/s)
@@ -223,6 +242,21 @@ class Controller:
         self.di_bits = 0
         self.extra_force = 0.0
         self.force = np.zeros(6)
+        self.force_noise_n = force_noise_n
+        self.rng = np.random.default_rng(seed)
+        # a stuck sensor: the reported force (or TCP pose) stays at one reading while the arm moves
+        self.stuck_force: np.ndarray | None = None
+        self.stuck_pose: np.ndarray | None = None
+        # the RTDE watchdog (rtde_set_watchdog on input_int_register_0, set through ur_rtde's setWatchdog):
+        # no update of that register for 1 / min_frequency stops the program
+        self.watchdog_s: float | None = None
+        self.reg0_at = time.monotonic()
+        self.watchdog_trips = 0
+        self.commands: deque[int] = deque(maxlen=200)  # the command register's changes, newest last
+        # a frozen state stream: nothing is sent, commands are still taken (stamped for the benchmark)
+        self.state_frozen_at: float | None = None
+        self.last_servo_at = 0.0
+        self.first_stop_after_freeze: float | None = None
         # script emulation
         self.executing = False
         self.pending_done = False
@@ -313,7 +347,7 @@ class Controller:
         if cmd == VERSION_CMD:
             conn.send(_frame(VERSION_CMD, b"\x01"))
         elif cmd == CONTROLLER_VERSION:
-            conn.send(_frame(CONTROLLER_VERSION, struct.pack(">IIII", *VERSION)))
+            conn.send(_frame(CONTROLLER_VERSION, struct.pack(">IIII", *self.version)))
         elif cmd == OUTPUTS:
             (freq,) = struct.unpack(">d", body[:8])
             names = [n for n in body[8:].decode().split(",") if n]
@@ -334,6 +368,9 @@ class Controller:
             rid = conn.setups_in
             if "NOT_FOUND" not in types:
                 conn.inputs[rid] = (names, _fmt(types))
+            else:
+                log.warning("input recipe %d asks for unknown variables: %s", rid,
+                            [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"])
             conn.send(_frame(INPUTS, bytes([rid]) + ",".join(types).encode()))
         elif cmd == START:
             conn.started = True
@@ -359,8 +396,13 @@ class Controller:
                 self.do_bits = (self.do_bits & ~mask) | (val & mask)
                 if self.do_bits != before:
                     self._gripper_changed()
-            if values.get("input_int_register_0") == 24:
-                self.servo_arrivals.append(time.perf_counter())
+            if "input_int_register_0" in values:
+                self.reg0_at = time.monotonic()
+                if not self.commands or self.commands[-1] != values["input_int_register_0"]:
+                    self.commands.append(int(values["input_int_register_0"]))
+                if values["input_int_register_0"] == 24:
+                    self.servo_arrivals.append(time.perf_counter())
+                    self.last_servo_at = time.time()
 
     def _outputs(self) -> dict[str, Any]:
         """Every output variable's value now (only what recipes ask for is packed)."""
@@ -369,7 +411,8 @@ class Controller:
         safety_bits = 1 << {SAFETY_NORMAL: BIT_NORMAL, SAFETY_PROTECTIVE: BIT_PROTECTIVE}.get(self.safety_mode, BIT_EMERGENCY)
         out: dict[str, Any] = {
             "timestamp": time.monotonic() - self.t0,
-            "actual_q": list(q), "target_q": list(q), "actual_TCP_pose": list(self.pose),
+            "actual_q": list(q), "target_q": list(q),
+            "actual_TCP_pose": list(self.pose if self.stuck_pose is None else self.stuck_pose),
             "target_TCP_pose": list(self.target if self.mode in ("linear", "servo") else self.pose),
             "actual_TCP_speed": list(self.velocity), "target_TCP_speed": list(self.velocity),
             "actual_TCP_force": list(self.force), "ft_raw_wrench": list(self.force),
@@ -417,14 +460,27 @@ class Controller:
             try:
                 with self.lock:
                     self.ticks += 1
+                    self._watchdog()
                     if self.runtime_state == PLAYING and self.safety_mode == SAFETY_NORMAL:
                         self._script_step()
                     self._move()
                     self._update_force()
                     self._track_pass()
-                    self._broadcast()
+                    if self.state_frozen_at is None:
+                        self._broadcast()
             except Exception:  # a bug here must not look like a frozen controller: say it, go on
                 log.exception("controller tick failed")
+
+    def _watchdog(self) -> None:
+        if self.watchdog_s is None or self.runtime_state != PLAYING:
+            return
+        if time.monotonic() - self.reg0_at > self.watchdog_s:
+            log.warning("RTDE watchdog: input_int_register_0 not updated for %.0f ms: program stopped",
+                        (time.monotonic() - self.reg0_at) * 1e3)
+            self.watchdog_trips += 1
+            self.watchdog_s = None
+            self._halt()
+            self.runtime_state = STOPPED
 
     def _reg(self, kind: str, i: int) -> Any:
         return self.inputs.get(f"input_{kind}_register_{i}", 0 if kind == "int" else 0.0)
@@ -479,10 +535,16 @@ class Controller:
                 self.pending_done = True
         elif cmd in (15, 16, 33, 34):  # speedStop, servoStop, stopL, stopJ
             self.stops += 1
+            if self.state_frozen_at is not None and self.first_stop_after_freeze is None:
+                self.first_stop_after_freeze = time.time()
             self._halt()
             self.out_int[0] = 2
         elif cmd == 31:  # triggerProtectiveStop
             self.protective_stop()
+        elif cmd == 35:  # setWatchdog: min frequency in input double 0
+            self.watchdog_s = 1.0 / max(float(self._reg("double", 0)), 1e-3)
+            self.reg0_at = time.monotonic()
+            self.out_int[0] = 2
         elif cmd == 47:  # isSteady
             self.out_int[1] = 1 if self.mode == "idle" else 0
             self.out_int[0] = 2
@@ -526,7 +588,11 @@ class Controller:
         y, z = self.frame.yz(self.pose[:3])
         in_wheel = (ref or free) and -5.0 <= y <= 125.0
         f = PINCH_FORCE_N + BEND_STIFFNESS_N_PER_MM * abs(z) if in_wheel else 0.0
-        self.force = np.array([0.0, 0.0, f + self.extra_force, 0.0, 0.0, 0.0])
+        if self.stuck_force is not None:
+            self.force = self.stuck_force
+            return
+        noise = self.rng.normal(0.0, self.force_noise_n, 6) if self.force_noise_n > 0 else np.zeros(6)
+        self.force = np.array([0.0, 0.0, f + self.extra_force, 0.0, 0.0, 0.0]) + noise
 
     def _track_pass(self) -> None:
         """Watch the TCP in the toolpath frame; a completed forward + return pass forms the strip."""
@@ -643,8 +709,14 @@ class Controller:
                 buf += data.decode(errors="replace")
                 if buf.lstrip().startswith("def ") or buf.lstrip().startswith("sec "):
                     if re.search(r"^end\s*$", buf, re.M):
+                        if not self.remote_control:
+                            # As on the robot: in local control, programs sent over the network are ignored.
+                            log.warning("control script ignored: the controller is in local control")
+                            buf = ""
+                            continue
                         log.info("control script uploaded (%d bytes): program running", len(buf))
                         with self.lock:
+                            self.watchdog_s = None
                             self._halt()
                             self.executing = self.pending_done = False
                             self.out_int[0] = 1
@@ -672,11 +744,11 @@ class Controller:
     def _dashboard(self, cmd: str) -> str:
         with self.lock:
             if cmd == "polyscopeversion":
-                return "URSoftware {}.{}.{}.{} (fake)".format(*VERSION)
+                return "URSoftware {}.{}.{}.{} (Jun 02 2025)".format(*self.version)
             if cmd == "get serial number":
                 return "20205500000"
             if cmd == "is in remote control":
-                return "true"
+                return "true" if self.remote_control else "false"
             if cmd == "robotmode":
                 return "Robotmode: RUNNING"
             if cmd == "safetystatus" or cmd == "safetymode":
@@ -722,6 +794,30 @@ class Controller:
             self.frozen = True
         elif word == "unfreeze":
             self.frozen = False
+        elif word == "freeze_state":  # the state stream stops; commands are still taken
+            with self.lock:
+                if arg == "off":
+                    self.state_frozen_at = None
+                else:
+                    self.state_frozen_at, self.first_stop_after_freeze = time.time(), None
+        elif word == "after_freeze":  # ms from freeze_state to the last servoL and to the first stop command
+            with self.lock:
+                t0 = self.state_frozen_at
+                if t0 is None:
+                    return "error the state stream is not frozen"
+                stop = self.first_stop_after_freeze
+                return json.dumps({"last_servo_ms": (self.last_servo_at - t0) * 1e3,
+                                   "stop_ms": None if stop is None else (stop - t0) * 1e3})
+        elif word == "remote":  # remote control on the teach pendant: `remote off` = local control
+            self.remote_control = arg != "off"
+        elif word == "stuck":  # `stuck force` / `stuck pose`: that reading stays as it is now; `stuck off`
+            with self.lock:
+                if arg == "force":
+                    self.stuck_force = self.force.copy()
+                elif arg == "pose":
+                    self.stuck_pose = self.pose.copy()
+                else:
+                    self.stuck_force = self.stuck_pose = None
         elif word == "silent":
             self.silent = arg != "off"
         elif word == "gripper_stuck":
@@ -737,7 +833,11 @@ class Controller:
                     "runtime_state": self.runtime_state, "safety_mode": self.safety_mode, "do": self.do_bits,
                     "di": self.di_bits, "connections": len(self.conns), "ticks": self.ticks,
                     "overruns": self.overruns, "cycles_formed": self.cycles_formed, "pstop_at": self.pstop_at, "stops": self.stops,
+                    "watchdog_s": self.watchdog_s, "watchdog_trips": self.watchdog_trips,
+                    "remote_control": self.remote_control, "version": ".".join(map(str, self.version)),
                 })
+        elif word == "commands":  # JSON list of the command register's last values (changes only)
+            return json.dumps(list(self.commands))
         elif word == "servo_periods":
             t = list(self.servo_arrivals)
             self.servo_arrivals.clear()
@@ -797,6 +897,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frame", default="", help='toolpath frame as JSON {"origin_m": [...], "y_axis": [...], "z_axis": [...]}')
     p.add_argument("--pins", default="0,1,0,1", help="gripper pins: reference out, free out, reference in, free in")
     p.add_argument("--max-speed", type=float, default=1.0, help="TCP speed bound (m/s)")
+    p.add_argument("--version", default=".".join(map(str, VERSION)), help="PolyScope version to report, e.g. 5.4.0.0")
+    p.add_argument("--start-offset", default=json.dumps(START_OFFSET_M),
+                   help="JSON [dx, dy, dz] (m): where the TCP starts, from the toolpath frame's origin")
+    p.add_argument("--local-control", action="store_true", help="start in local control (remote control off)")
     a = p.parse_args(argv)
     from cellrt.bus import Bus, BusConfig, terminate_on_signals
     from cellrt.log import setup_logging
@@ -810,7 +914,11 @@ def main(argv: list[str] | None = None) -> int:
         if a.bus:
             bus = stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "ur-controller"))
             plant = PlantCoupling(bus)
-        serve_until(stop, Controller(a.host, frame, pins, plant, a.control_port, a.max_speed), a.host)
+        v = [int(x) for x in (a.version.split(".") + ["0"] * 4)[:4]]
+        dx, dy, dz = (float(x) for x in json.loads(a.start_offset))
+        ctl = Controller(a.host, frame, pins, plant, a.control_port, a.max_speed, (v[0], v[1], v[2], v[3]), (dx, dy, dz))
+        ctl.remote_control = not a.local_control
+        serve_until(stop, ctl, a.host)
     return 0
 
 

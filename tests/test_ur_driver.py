@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import threading
 import time
 
@@ -68,24 +71,25 @@ def test_connect_home_whole_toolpath_and_force(arm):
     res = backend.run_toolpath(command(tp, "return"))
     status = ur.status()
     assert abs(status["y_mm"]) < 0.3 and abs(status["z_mm"]) < 0.3
-    assert res["max_force_n"] == 0.0  # nothing gripped: no load
+    assert res["max_force_n"] < 5.0  # nothing gripped: no load, only the sensor's noise
     # The gripper's outputs are the UR's: hold the strip and the wheel loads the TCP.
     ur("force 25")
     time.sleep(0.05)
-    assert backend.state().tcp_force[2] == pytest.approx(25.0)
+    assert backend.state().tcp_force[2] == pytest.approx(25.0, abs=3.0)
     assert not faults.items
 
 
 @pytest.mark.timeout(30)
 def test_envelope_and_arguments_are_checked_in_the_driver(arm):
     backend, ur, _ = arm
+    start = ur.status()["pose"]
     with pytest.raises(Refused, match="leaves the envelope"):
         backend.run_toolpath(command(toolpath(-80.0)))
     with pytest.raises(BadArgs, match="Invalid enum value 'sideways' - at `\\$.pass`"):
         backend.run_toolpath(command(toolpath(-10.0), "sideways"))
     with pytest.raises(Refused, match="needs a toolpath"):
         backend.run_toolpath(command(None))
-    assert ur.status()["y_mm"] == pytest.approx(0.0, abs=1e-6)  # nothing moved
+    assert ur.status()["pose"] == start  # nothing moved
 
 
 @pytest.mark.timeout(30)
@@ -178,3 +182,102 @@ def test_a_controller_that_never_answers_is_an_error_within_the_deadline():
         with pytest.raises(ActionError, match="no answer from the UR .* within 1.5 s"):
             UrArm(None, cell(ur.host, connect_timeout_s=1.5), None)
         assert time.monotonic() - t0 < 3.0
+
+
+# --- what the project's own fakes used to hide ------------------------------------------------------
+
+
+def _arm_with(ur, faults: Faults | None = None, **settings) -> UrArm:
+    return UrArm(None, cell(ur.host, **settings), faults)
+
+
+@pytest.mark.timeout(40)
+def test_a_frozen_state_stream_stops_servol_within_a_period_of_going_stale():
+    """The controller keeps taking commands but sends no state: no servoL may go out on that blind state."""
+    with fake_ur() as ur:
+        # 50 ms: this shared test machine's fake slips by tens of ms; the cell's default is 3 ms (the benchmark).
+        backend = _arm_with(ur, servo_stale_s=0.05, stream_speed_mm_s=60.0)
+        try:
+            backend.home()
+            threading.Timer(0.5, lambda: ur("freeze_state")).start()
+            with pytest.raises(ActionError, match=r"no fresh robot state for \d+\.\d ms \(limit 50\.0 ms\) at sample "
+                                                  r"\d+/\d+: streaming stopped"):
+                backend.run_toolpath(command(toolpath(-20.0)))
+            after = json.loads(ur("after_freeze"))
+            # Stale at 50 ms, then at most one 2 ms period (plus this busy machine's wake-up jitter); without
+            # the check the stream went on until the monitor's 0.25 s stale bound stopped it.
+            assert 0.0 < after["last_servo_ms"] < 150.0, after
+            deadline = time.monotonic() + 2.0
+            while ur.status()["runtime_state"] != 1 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert ur.status()["runtime_state"] == 1  # the program was stopped (dashboard, else the watchdog)
+            ur("freeze_state off")
+        finally:
+            backend.close()
+
+
+@pytest.mark.timeout(40)
+@pytest.mark.parametrize("reading", ["force", "pose"])
+def test_a_stuck_sensor_reading_stops_the_pass(reading):
+    """A force (or pose) that repeats exactly while the TCP is commanded to move is not a measurement."""
+    with fake_ur() as ur:
+        backend = _arm_with(ur)
+        try:
+            backend.home()
+            backend.run_toolpath(command(toolpath(-20.0)))  # a normal pass: the sensor's noise is no stuck reading
+            backend.run_toolpath(command(toolpath(-20.0), "return"))
+            ur(f"stuck {reading}")
+            with pytest.raises(ActionError, match=f"TCP {reading} reading stuck at .* for 0.1\\d s while the TCP was "
+                                                  "commanded"):
+                backend.run_toolpath(command(toolpath(-20.0)))
+            assert ur.status()["stops"] >= 1
+        finally:
+            ur("stuck off")
+            backend.close()
+
+
+@pytest.mark.timeout(40)
+def test_the_controller_enforces_the_rtde_watchdog_when_the_driver_hangs():
+    with fake_ur() as ur:
+        # The monitor's own stale bound is set long here, so that what stops the program is the controller.
+        backend = _arm_with(ur, watchdog_hz=4.0, stale_state_s=5.0)
+        try:
+            assert ur.status()["watchdog_s"] == pytest.approx(0.25)
+            time.sleep(1.0)  # idle: the driver's heartbeat keeps the program running
+            st = ur.status()
+            assert st["runtime_state"] == 2 and st["watchdog_trips"] == 0, st
+            w = backend.worker
+            assert w is not None and w._proc is not None
+            os.kill(w._proc.pid, signal.SIGSTOP)  # the driver's ur_rtde process hangs
+            try:
+                deadline = time.monotonic() + 3.0
+                while ur.status()["watchdog_trips"] == 0 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                st = ur.status()
+                assert st["watchdog_trips"] == 1 and st["runtime_state"] == 1, st
+            finally:
+                os.kill(w._proc.pid, signal.SIGCONT)
+        finally:
+            backend.close()
+
+
+@pytest.mark.timeout(30)
+def test_remote_control_off_is_said_clearly():
+    with fake_ur("--local-control") as ur:
+        assert ur.status()["version"].startswith("5.23")  # a current PolyScope 5: ur_rtde asks the dashboard
+        with pytest.raises(ActionError, match=f"the UR at {ur.host} is in local control: switch it to Remote Control"):
+            UrArm(None, cell(ur.host), None)
+        ur("remote on")
+        backend = UrArm(None, cell(ur.host), None)
+        backend.close()
+
+
+@pytest.mark.timeout(30)
+def test_the_fake_arm_starts_away_from_home_and_homing_is_a_real_motion(arm):
+    backend, ur, _ = arm
+    start = np.asarray(ur.status()["pose"][:3])
+    home = np.asarray(backend.cfg.home_pose[:3])
+    assert np.linalg.norm(start - home) > 0.1
+    res = backend.home()
+    assert res["duration_s"] > 0.1 / backend.cfg.home_speed_m_s * 0.9  # at most the cell's homing speed
+    assert np.allclose(ur.status()["pose"][:3], home, atol=1e-3)

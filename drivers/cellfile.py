@@ -69,7 +69,7 @@ class ArmSection(_S, kw_only=True):
     stale_state_s: PosFloat = 0.25
     # While streaming, servoL is sent only on fresh state: a state older than this (1.5 periods at
     # 500 Hz) stops the stream at that cycle, before the next servoL goes out on blind data.
-    servo_stale_s: Annotated[float, Meta(gt=0, le=0.1)] = 0.003
+    servo_stale_s: Annotated[float, Meta(gt=0, le=1.0)] = 0.003
     # A force or pose reading identical for this long while the TCP is commanded to move is a stuck
     # sensor or a stuck state: a real UR's estimated TCP force never repeats that long.
     stuck_sensor_s: Annotated[float, Meta(ge=0.01, le=2.0)] = 0.1

@@ -89,7 +89,7 @@ def test_fake_ur_speaks_rtde():
     with fake_ur() as ur, socket.create_connection((ur.host, 30004), timeout=2) as s:
         assert _rtde(s, 86, struct.pack(">H", 2)) == (86, b"\x01")
         cmd, body = _rtde(s, 118)
-        assert cmd == 118 and struct.unpack(">IIII", body)[:2] == (5, 4)
+        assert cmd == 118 and struct.unpack(">IIII", body)[:2] == (5, 23)  # a current PolyScope 5
         cmd, body = _rtde(s, 79, struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,robot_mode,nonsense,")
         assert cmd == 79 and body[1:] == b"DOUBLE,VECTOR6D,INT32,NOT_FOUND"
         cmd, body = _rtde(s, 79, struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,")

@@ -95,6 +95,7 @@ def test_envelope_and_arguments_are_checked_in_the_driver(arm):
 @pytest.mark.timeout(30)
 def test_force_limit_stops_the_arm(arm):
     backend, ur, _ = arm
+    backend.home()  # the fake arm starts away from home, as a real one does
     ur("force 300")
     t0 = time.monotonic()
     with pytest.raises(ActionError, match="over the limit 250 N"):

@@ -54,8 +54,8 @@ class Prepared:
 
 def prepare(opts: DryRunOptions) -> Prepared:
     """Load and check every input; raises BadInput (exit 2) before anything starts."""
+    from cellrt.cycle.controller import check_twin_fits, make_mpc
     from cellrt.mpc import MpcInfeasible
-    from cellrt.runtime import check_twin_fits, make_mpc
     from cellrt.twin import twinfile
     from fakes.plant import PlantParams
 

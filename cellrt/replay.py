@@ -1,16 +1,13 @@
 """`cellrt replay`: re-run the twin, the RLS update and the MPC on a log's measurements.
 
-The replay does what `cellrt.runtime.Runtime` did, with the same arithmetic in the same
-order, from what the log holds: the plan (the TOML stored in the JobMetadata, parsed
-with tomllib), the twin (its file, whose hash must be the one the job recorded) and the
-measured shapes (runtime/measured). A fresh `CondensedMpc` from `runtime.make_mpc`
-solves in the same sequence as the runtime's (OSQP keeps state between solves, its step size
-among it), cold-started as the runtime does (or warm-started from the previous plan, for logs
-of runtimes that did: tried when the cold replay differs), and
-`rls.decide` / `Rls.update_from_measurement` / `Twin.with_B` / `CondensedMpc.set_b`
-follow the runtime's `_update`. Identical decisions are expected: the toolpaths, the
-predictions, the RLS triggers and B are compared cycle by cycle, and the first
-difference is reported with its cycle and its likely cause.
+The replay feeds what the log holds to a fresh `FormingController` (cellrt/cycle/controller.py),
+the object the runtime makes every decision with: the plan (the TOML stored in the JobMetadata),
+the twin (its file, whose hash must be the one the job recorded) and the measured shapes
+(runtime/measured), in the order the runtime saw them. The controller solves cold as the runtime
+does (or warm-started from the previous plan, for logs of runtimes that did: tried when the cold
+replay differs). Identical decisions are expected: the toolpaths, the predictions, the RLS
+triggers and B are compared cycle by cycle, and the first difference is reported with its cycle
+and its likely cause.
 
 Adaptation on/off: `JobMetadata.adapt` when the log records it; in older logs it is
 inferred (adaptation was on exactly when the log holds an RLS update; if none was
@@ -128,22 +125,15 @@ def _measured(log: JobLog, k: int) -> np.ndarray | None:
 
 
 class _Replayer:
-    """The runtime's loop, fed from the log instead of the cell."""
+    """The runtime's decisions, fed from the log instead of the cell."""
 
     def __init__(self, log: JobLog, plan: Any, twin: Any, adapt: bool, tol: float, warm_start: bool) -> None:
-        from cellrt.runtime import check_twin_fits, make_mpc
-        from cellrt.twin.rls import Rls, RlsConfig
+        from cellrt.cycle.controller import FormingController, check_twin_fits
 
-        self.log, self.plan, self.twin, self.adapt, self.tol = log, plan, twin, adapt, tol
+        self.log, self.plan, self.adapt, self.tol = log, plan, adapt, tol
         self.warm_start = warm_start
         check_twin_fits(plan, twin, "replay twin")
-        self.mpc = make_mpc(plan, twin)
-        a = plan.adaptation
-        self.rls = Rls(B=twin.B, config=RlsConfig(
-            forgetting=a.forgetting, p0=a.p0, p_trace_cap=a.max_p_trace,
-            error_threshold_mm=a.error_trigger_mm, stagnation_threshold_mm=a.stagnation_mm))
-        self.target = np.asarray(plan.target.deflection_mm, dtype=float)
-        self.z_target = twin.lift(self.target)
+        self.ctl = FormingController(plan, twin, adapt, warm_start=warm_start)
         self.cycles: list[_Cycle] = []
         self.notes: list[str] = []
         self.stop: dict[str, Any] = {}
@@ -155,31 +145,29 @@ class _Replayer:
         if x is None:
             self.notes.append("the log holds no initial measurement: nothing to replay")
             return
-        x_prev: np.ndarray | None = None
-        toolpath_applied: np.ndarray | None = None
-        k = 0
+        ctl = self.ctl
+        ctl.observe(x)
         while True:
-            err = float(np.max(np.abs(x - self.target)))
+            k = ctl.cycle
+            stop = ctl.should_stop()
             logged_next = any((k + 1) in d for d in (self.log.plans, self.log.toolpaths, self.log.cycles))
-            if err < self.plan.job.tolerance_mm or k >= self.plan.job.max_cycles:
-                self._stopped(k, err, logged_next)
+            if stop.stop:
+                self._stopped(k, stop.max_error_mm, logged_next)
                 return
             if not logged_next:
-                self._log_ends(k, err)
+                self._log_ends(k, stop.max_error_mm)
                 return
             c = _Cycle(k + 1)
             self.cycles.append(c)
-            step = self._plan(c, x, toolpath_applied)
-            if step is None:
+            if not self._plan(c):
                 return
-            u, pred, toolpath_applied = step
-            k += 1
+            k = ctl.begin_cycle()
             x_next = _measured(self.log, k)
             if x_next is None:
                 c.note = "planned, but its measurement is not in the log (the log ends here)"
                 return
-            x_prev, x = x, x_next
-            if not self._update(c, x, x_prev, u, pred):
+            ctl.observe(x_next)
+            if not self._update(c):
                 return
 
     def _stopped(self, k: int, err: float, logged_next: bool) -> None:
@@ -202,20 +190,15 @@ class _Replayer:
         else:
             self.notes.append(f"the log ends after cycle {k}" + (f" (job {end.outcome})" if end else " (cut off)"))
 
-    def _plan(self, c: _Cycle, x: np.ndarray, toolpath_applied: np.ndarray | None):
+    def _plan(self, c: _Cycle) -> bool:
         from cellrt.mpc import MpcError
-        from cellrt.twin import chebyshev
 
-        z0 = self.twin.lift(x)
-        prev = toolpath_applied if self.plan.mpc.max_change_mm is not None else None
         try:
-            res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev, warm_start=self.warm_start)
+            move = self.ctl.plan_next()
         except MpcError as e:
             c.causes.append(f"the replay's MPC failed: {e}")
-            return None
-        u = res.first_coeffs_mm
-        z_path = np.asarray(chebyshev.evaluate(u))
-        pred = self.twin.decode(self.twin.step(z0, u))
+            return False
+        res, z_path, pred = move.result, move.toolpath_mm, move.predicted_mm
         k = c.index
         c.replayed.update(status=res.status, iterations=int(res.iterations))
         logged_tp = _logged_toolpath(self.log, k)
@@ -226,14 +209,14 @@ class _Replayer:
             c.logged.update(status=lp.status, iterations=lp.iterations)
             c.diffs["plan_coeffs"] = _maxdiff(res.coeffs_mm, lp.coeffs)
             if lp.predicted_mm:
-                c.diffs["horizon_prediction"] = _maxdiff([self.twin.decode(z) for z in res.z_pred[1:]], lp.predicted_mm)
+                c.diffs["horizon_prediction"] = _maxdiff(move.horizon_mm, lp.predicted_mm)
         lpred = self.log.predictions.get(k)
         if lpred is not None:
             c.diffs["prediction"] = _maxdiff(pred, lpred.predicted_mm)
         if logged_tp is None and lp is None:
             c.note = "the log holds no plan for this cycle"
         self._explain_plan(c)
-        return u, pred, z_path
+        return True
 
     def _explain_plan(self, c: _Cycle) -> None:
         tol = self.tol
@@ -257,24 +240,18 @@ class _Replayer:
             cause = "the MPC's answer differs with the same inputs and iterations (numerics of another build?)"
         c.causes.append(f"plan differs ({what}): {cause}")
 
-    def _update(self, c: _Cycle, x: np.ndarray, x_prev: np.ndarray, u: np.ndarray, pred: np.ndarray) -> bool:
-        from cellrt.twin.rls import decide
-
+    def _update(self, c: _Cycle) -> bool:
         a = self.plan.adaptation
-        d = decide(x, pred, x_prev, a.error_trigger_mm, a.stagnation_mm)
-        k = c.index
-        limit = self.plan.motion.max_model_error_mm
-        if limit is not None and d.max_error_mm > limit:
+        up = self.ctl.update()
+        d, k = up.decision, c.index
+        if up.model_fault:
+            limit = self.plan.motion.max_model_error_mm
             faulted = any("update" in f.state or "model" in f.cause for f in self.log.faults)
             c.note = f"the replay faults here: prediction {d.max_error_mm:.2f} mm off (limit {limit} mm)"
             if not faulted:
                 c.causes.append(c.note + ", but the log shows no such fault")
             return False
-        updated = self.adapt and d.update
-        if updated:
-            self.rls.update_from_measurement(self.twin, x_prev, u, x)
-            self.twin = self.twin.with_B(self.rls.B)
-            self.mpc.set_b(self.rls.B)
+        updated = up.updated
         rec = self.log.cycles.get(k)
         lrls = self.log.rls.get(k)
         logged_updated = lrls is not None or bool(rec and rec.rls_updated)
@@ -295,7 +272,7 @@ class _Replayer:
         if lrls is not None and lrls.b_after:
             self.b_logged = np.asarray(lrls.b_after, dtype=float)
         if updated or lrls is not None:
-            c.diffs["b"] = _maxdiff(self.rls.B, self.b_logged)
+            c.diffs["b"] = _maxdiff(self.ctl.rls.B, self.b_logged)
             if c.diffs["b"] > self.tol:
                 if self.b_diverged_at is None:
                     self.b_diverged_at = k

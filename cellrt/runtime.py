@@ -1,11 +1,8 @@
 """Runs one forming job: drives the cycle machine, talks to the drivers through clients.
 
-The loop (docs/method.md, the planner and the online update):
-    measure x_k (Vicon snapshot -> geometry.py) -> compare with the twin's prediction ->
-    RLS update of B when a trigger fires -> stop if max |x_k - r| < tolerance or k = max cycles ->
-    plan with the MPC from z_k = lift(x_k) -> run only the first toolpath (receding horizon)
-
-Everything decided is published on the bus (the recorder is the one writer of the log).
+The decisions (plan, RLS update, when to stop, a resumed job's state) are the
+`FormingController`'s (cellrt/cycle/controller.py): the runtime sequences the devices around it
+and publishes everything decided on the bus (the recorder is the one writer of the log).
 
 Safety: no motion without a validated toolpath inside the envelope, a live
 recorder and live drivers. Any doubt (a node vanishing, a device refusing or
@@ -30,15 +27,15 @@ from cellrt import messages as m
 from cellrt.bus import Bus, LivenessWatch
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
 from cellrt.contracts import END_BOTH, END_FREE
+from cellrt.cycle.controller import FormingController, Restored, toolpath_message
 from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
-from cellrt.mpc import CondensedMpc, MpcError, MpcLimits, MpcWeights
+from cellrt.mpc import MpcError
 from cellrt.plan import Plan
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev
 from cellrt.twin.lift import Twin
-from cellrt.twin.rls import Rls, RlsConfig, decide
 
 log = logging.getLogger("cellrt.runtime")
 
@@ -71,32 +68,6 @@ class JobResult:
         return self.cycles[-1].max_error_mm if self.cycles else None
 
 
-def make_mpc(plan: Plan, twin: Twin) -> CondensedMpc:
-    mp, env = plan.mpc, plan.envelope
-    # Q = diag(q_lifted for the observables, q_reduced for the PCA states), Q_N = terminal_scale Q.
-    q = np.concatenate([np.full(twin.d_z - len(mp.q_reduced), mp.q_lifted), np.asarray(mp.q_reduced, dtype=float)])
-    weights = MpcWeights(q=q, qn=mp.terminal_scale * q, r=np.full(twin.p, mp.r))
-    limits = MpcLimits(
-        z_min_mm=env.z_min_mm,
-        z_max_mm=env.z_max_mm,
-        coeff_min_mm=np.asarray(mp.coeff_min_mm),
-        coeff_max_mm=np.asarray(mp.coeff_max_mm),
-        end_margin_mm=mp.end_margin_mm,
-        max_change_mm=mp.max_change_mm,
-    )
-    return CondensedMpc(twin.A, twin.B, horizon=mp.horizon, limits=limits, weights=weights, u_scale=twin.u_scale,
-                        solver=mp.solver)
-
-
-def check_twin_fits(plan: Plan, twin: Twin, where: str) -> None:
-    if twin.n_x != m.N_TRACKERS:
-        raise BadInput(where, f"twin has {twin.n_x} trackers, the cell measures {m.N_TRACKERS}")
-    if twin.p != m.N_CHEB:
-        raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
-    if len(plan.mpc.q_reduced) != twin.r:
-        raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
-
-
 class Runtime(CycleModel):
     """One job. Construct, then `run()`; the caller owns the bus and the processes."""
 
@@ -117,7 +88,6 @@ class Runtime(CycleModel):
     ) -> None:
         super().__init__()
         self.plan = plan
-        self.twin = twin
         self.bus = bus
         self.adapt = plan.adaptation.enabled if adapt is None else adapt
         self.twin_hash = twin_hash
@@ -137,21 +107,8 @@ class Runtime(CycleModel):
         self.arm = ArmClient(self.cmd)
         self.vicon = ViconClient(self.cmd)
         self.gripper = GripperClient(self.cmd)
-        self.target = np.asarray(plan.target.deflection_mm, dtype=float)
-        self.mpc = make_mpc(plan, twin)
-        a = plan.adaptation
-        self.rls = Rls(
-            B=twin.B,
-            config=RlsConfig(
-                forgetting=a.forgetting,
-                p0=a.p0,
-                p_trace_cap=a.max_p_trace,
-                error_threshold_mm=a.error_trigger_mm,
-                stagnation_threshold_mm=a.stagnation_mm,
-            ),
-        )
+        self.ctl = FormingController(plan, twin, self.adapt)
         self.result = JobResult(self.job_id, "running")
-        self.cycle = 0
         self._fault_cause = ""
         self._fault_lock = threading.Lock()
         self._pause = threading.Event()
@@ -160,44 +117,27 @@ class Runtime(CycleModel):
         self._entered = time.monotonic()
         self._prev_state = "idle"
         self.machine = build(self, plan.state_timeouts(), after_state_change="_on_state_change")
-        self.z_target = twin.lift(self.target)
-        self.x: np.ndarray | None = None
-        self.x_prev: np.ndarray | None = None
-        self.pred: np.ndarray | None = None
-        self.u_applied: np.ndarray | None = None
-        self.toolpath_applied: np.ndarray | None = None
         self.last_solve_ms = 0.0
         self._watch: LivenessWatch | None = None
         if resume is not None:
             self._restore(resume)
 
+    @property
+    def cycle(self) -> int:
+        """The cycle being formed (0: the initial capture); the controller keeps the count."""
+        return self.ctl.cycle
+
     def _restore(self, point: ResumePoint) -> None:
         """The job's state after its last completed cycle, from the log."""
         recs = point.cycles
-        self.cycle = point.cycle
-        self.x = np.asarray(recs[-1].measured_mm, dtype=float)
-        self.x_prev = np.asarray(recs[-2].measured_mm, dtype=float) if len(recs) > 1 else None
-        if recs[-1].toolpath_mm is not None:
-            self.toolpath_applied = np.asarray(recs[-1].toolpath_mm, dtype=float)
-        for b in point.b_after.values():
-            if b.shape != self.twin.B.shape:
-                raise BadInput(str(point.log), f"B in the log is {b.shape}, the twin's is {self.twin.B.shape}")
-        # Replay the planner's history (the same B updates and solves in the same order): OSQP keeps
-        # state between solves, so this is what makes the next plan the one the job would have made.
-        base = self.twin
-        for j, rec in enumerate(recs[:-1]):
-            if j in point.b_after:
-                self.mpc.set_b(point.b_after[j])
-                self.twin = base.with_B(point.b_after[j])
-            self.mpc.solve(self.twin.lift(np.asarray(rec.measured_mm)), self.z_target, warm_start=False)
-        if point.cycle in point.b_after:
-            self.mpc.set_b(point.b_after[point.cycle])
-            self.twin = base.with_B(point.b_after[point.cycle])
-        if point.b is not None:
-            self.rls.B = point.b.copy()
-            if point.p is not None:
-                self.rls.P = point.p.copy()
-            self.rls.updates = point.rls_updates
+        try:
+            self.ctl.restore(Restored(
+                cycle=point.cycle, measured_mm=[np.asarray(r.measured_mm, dtype=float) for r in recs],
+                last_toolpath_mm=None if recs[-1].toolpath_mm is None else np.asarray(recs[-1].toolpath_mm, dtype=float),
+                b_after=point.b_after, b=point.b, p=point.p, rls_updates=point.rls_updates,
+            ))
+        except ValueError as e:
+            raise BadInput(str(point.log), str(e)) from None
         for r in recs:
             self.result.cycles.append(
                 CycleResult(r.cycle, np.asarray(r.measured_mm), None if r.predicted_mm is None else np.asarray(r.predicted_mm),
@@ -390,7 +330,7 @@ class Runtime(CycleModel):
                 return
             self._plan()
             self._check()
-            self.cycle += 1  # from here on every transition belongs to the cycle being formed
+            self.ctl.begin_cycle()  # from here on every transition belongs to the cycle being formed
             if self._pause.is_set():
                 self.pause()  # type: ignore[attr-defined]
                 self.progress("paused: waiting for `cellrt ctl resume` (or abort)")
@@ -419,22 +359,20 @@ class Runtime(CycleModel):
         self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
         self._check()
         self.released()  # type: ignore[attr-defined]
-        last = self.x
+        last = self.ctl.x
         assert last is not None
         full = point.executed == "full" and point.interrupted_prediction is not None and point.interrupted_toolpath is not None
         if full:
             # The toolpath ran to the end: this capture is the measurement of the interrupted cycle.
-            self.cycle = point.interrupted_cycle
             tp = point.interrupted_toolpath
-            self.pred = np.asarray(point.interrupted_prediction.predicted_mm, dtype=float)
-            self.u_applied = np.asarray(tp.coeffs if tp.coeffs is not None else chebyshev.fit(np.asarray(tp.z_mm)), dtype=float)
-            self.toolpath_applied = np.asarray(tp.z_mm, dtype=float)
-            expected, what = self.pred, "the twin's prediction for the interrupted toolpath"
+            self.ctl.expect(point.interrupted_cycle, point.interrupted_prediction.predicted_mm,
+                            tp.coeffs if tp.coeffs is not None else chebyshev.fit(np.asarray(tp.z_mm)), tp.z_mm)
+            expected, what = self.ctl.pred, "the twin's prediction for the interrupted toolpath"
         else:
             expected, what = last, f"the measurement of cycle {point.cycle}"
         self._capture()
-        assert self.x is not None
-        off = float(np.max(np.abs(self.x - expected)))
+        assert self.ctl.x is not None
+        off = float(np.max(np.abs(self.ctl.x - expected)))
         limit = self.plan.motion.resync_limit_mm
         self.progress(f"re-sync: the strip is {off:.2f} mm from {what} (limit {limit} mm)")
         if off > limit and not self.confirm(
@@ -462,7 +400,7 @@ class Runtime(CycleModel):
         if missing:
             raise JobFault(f"preflight: not alive on the bus: {', '.join(sorted(missing))}")
         self._check()
-        problem = toolpath_problem(_toolpath(np.zeros(m.N_CHEB), self.job_id, 0), self.plan.envelope.z_min_mm,
+        problem = toolpath_problem(toolpath_message(np.zeros(m.N_CHEB), self.job_id, 0), self.plan.envelope.z_min_mm,
                                    self.plan.envelope.z_max_mm)
         if problem:
             raise JobFault(f"preflight: envelope: {problem}")
@@ -482,62 +420,46 @@ class Runtime(CycleModel):
             x, _diag = geometry.deflection_from_markers(snap.markers)
         except BadInput as e:
             raise JobFault(f"capture: the snapshot's markers make no coupon frame: {e}") from None
-        self.x_prev, self.x = self.x, x
+        self.ctl.observe(x)
         snap = m.Snapshot(
             job_id=self.job_id, cycle=self.cycle, deflection_mm=x, frames=snap.frames,
             spread_mm=snap.spread_mm, markers=snap.markers,
         )
         self.bus.publish(topics.RUNTIME_SNAPSHOT, snap)
 
-    def _max_error(self) -> float:
-        assert self.x is not None
-        return float(np.max(np.abs(self.x - self.target)))
-
     def _finished(self) -> bool:
-        err = self._max_error()
-        if err < self.plan.job.tolerance_mm:
-            self.progress(f"cycle {self.cycle}: max error {err:.2f} mm < tolerance {self.plan.job.tolerance_mm} mm: done")
-            return True
-        if self.cycle >= self.plan.job.max_cycles:
-            self.progress(f"cycle {self.cycle}: max cycles reached, max error {err:.2f} mm")
-            return True
-        return False
+        stop = self.ctl.should_stop()
+        if stop.reason == "tolerance":
+            self.progress(f"cycle {self.cycle}: max error {stop.max_error_mm:.2f} mm < tolerance "
+                          f"{self.plan.job.tolerance_mm} mm: done")
+        elif stop.reason == "max_cycles":
+            self.progress(f"cycle {self.cycle}: max cycles reached, max error {stop.max_error_mm:.2f} mm")
+        return stop.stop
 
     def _plan(self) -> None:
-        assert self.x is not None
         t0 = time.perf_counter()
-        z0 = self.twin.lift(self.x)
-        prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
         try:
-            # Cold: the plan then depends only on the state and B, never on solver history, so a
-            # replayed or resumed job makes the same decision (warm starting saves < 1 ms).
-            res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev, warm_start=False)
+            move = self.ctl.plan_next(self.job_id)
         except MpcError as e:
             raise JobFault(f"plan: {e}") from None
-        u = res.first_coeffs_mm
-        tp = _toolpath(u, self.job_id, self.cycle + 1)
-        problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
-        if problem:  # the MPC's constraints should make this impossible: never move on a doubt
-            raise JobFault(f"plan: the planned toolpath fails its check: {problem}")
-        self.pred = self.twin.decode(self.twin.step(z0, u))
-        self.u_applied = u
-        self.toolpath_applied = np.asarray(tp.z_mm)
+        if move.problem:  # the MPC's constraints should make this impossible: never move on a doubt
+            raise JobFault(f"plan: the planned toolpath fails its check: {move.problem}")
+        res = move.result
         self.last_solve_ms = res.solve_ms
-        preds = [self.twin.decode(z) for z in res.z_pred[1:]]
         self.bus.publish(
             topics.RUNTIME_PLAN,
             m.PlanResult(
-                job_id=self.job_id, cycle=self.cycle + 1, status=res.status, coeffs=res.coeffs_mm,
-                toolpaths_mm=res.toolpaths_mm, predicted_mm=preds, objective=float(res.objective),
+                job_id=self.job_id, cycle=move.cycle, status=res.status, coeffs=res.coeffs_mm,
+                toolpaths_mm=res.toolpaths_mm, predicted_mm=move.horizon_mm, objective=float(res.objective),
                 iterations=int(res.iterations), solve_ms=float(res.solve_ms),
             ),
         )
         self.bus.publish(
             topics.RUNTIME_PREDICTION,
-            m.TwinPrediction(job_id=self.job_id, cycle=self.cycle + 1, predicted_mm=self.pred,
-                             reduced=self.twin.reduced(self.twin.step(z0, u)), coeffs=u),
+            m.TwinPrediction(job_id=self.job_id, cycle=move.cycle, predicted_mm=move.predicted_mm,
+                             reduced=move.predicted_reduced, coeffs=move.coeffs_mm),
         )
-        self._tp = tp
+        self._tp = toolpath_message(move.coeffs_mm, self.job_id, move.cycle)
         self._plan_ms = (time.perf_counter() - t0) * 1e3
 
     def _motion(self) -> None:
@@ -562,48 +484,40 @@ class Runtime(CycleModel):
 
     def _update(self) -> None:
         """Compare with the prediction, adapt B if a trigger fires, record the cycle."""
-        assert self.x is not None and self.x_prev is not None and self.pred is not None and self.u_applied is not None
         t0 = time.perf_counter()
-        d = decide(self.x, self.pred, self.x_prev, self.plan.adaptation.error_trigger_mm, self.plan.adaptation.stagnation_mm)
-        limit = self.plan.motion.max_model_error_mm
-        if limit is not None and d.max_error_mm > limit:
-            raise JobFault(
-                f"update: the twin's prediction is {d.max_error_mm:.2f} mm off the measurement "
-                f"(limit {limit} mm): the model no longer describes the strip"
-            )
-        updated = False
-        if self.adapt and d.update:
-            delta = self.rls.update_from_measurement(self.twin, self.x_prev, self.u_applied, self.x)
-            self.twin = self.twin.with_B(self.rls.B)
-            self.mpc.set_b(self.rls.B)
-            updated = True
+        up = self.ctl.update()
+        if up.model_fault:
+            raise JobFault(f"update: {up.model_fault}")
+        d, rls = up.decision, self.ctl.rls
+        if up.updated:
             self.bus.publish(
                 topics.RUNTIME_RLS,
                 m.RlsUpdate(
                     job_id=self.job_id, cycle=self.cycle, trigger=d.trigger, max_error_mm=d.max_error_mm,
-                    max_change_mm=min(d.max_change_mm, 1e9), delta_b=delta, b_after=self.rls.B,
-                    p_after=self.rls.P, p_trace=float(np.trace(self.rls.P)),
+                    max_change_mm=min(d.max_change_mm, 1e9), delta_b=up.delta_b, b_after=rls.B,
+                    p_after=rls.P, p_trace=float(np.trace(rls.P)),
                 ),
             )
-        self._record_cycle(self.pred, updated, (time.perf_counter() - t0) * 1e3)
-        err = self._max_error()
+        self._record_cycle(self.ctl.pred, up.updated, (time.perf_counter() - t0) * 1e3)
+        err = self.ctl.max_error_mm()
         self.progress(
             f"cycle {self.cycle}/{self.plan.job.max_cycles}: max error {err:.2f} mm, "
-            f"prediction off by {d.max_error_mm:.2f} mm" + (f", RLS update ({d.trigger})" if updated else "")
+            f"prediction off by {d.max_error_mm:.2f} mm" + (f", RLS update ({d.trigger})" if up.updated else "")
         )
 
     def _record_cycle(self, predicted: np.ndarray | None, updated: bool = False, update_ms: float = 0.0) -> None:
-        assert self.x is not None
-        err = self._max_error()
-        tp = self.toolpath_applied if self.cycle > 0 else None
-        rec = CycleResult(self.cycle, self.x.copy(), None if predicted is None else predicted.copy(), tp, err, updated,
+        x = self.ctl.x
+        assert x is not None
+        err = self.ctl.max_error_mm()
+        tp = self.ctl.toolpath_applied if self.cycle > 0 else None
+        rec = CycleResult(self.cycle, x.copy(), None if predicted is None else predicted.copy(), tp, err, updated,
                           self.last_solve_ms if self.cycle > 0 else 0.0,
                           (getattr(self, "_plan_ms", 0.0) + update_ms) if self.cycle > 0 else 0.0)
         self.result.cycles.append(rec)
         self.bus.publish(
             topics.RUNTIME_CYCLE,
             m.CycleRecord(
-                job_id=self.job_id, cycle=self.cycle, toolpath_mm=tp, measured_mm=self.x,
+                job_id=self.job_id, cycle=self.cycle, toolpath_mm=tp, measured_mm=x,
                 predicted_mm=predicted, max_error_mm=err, rls_updated=updated, solve_ms=rec.solve_ms,
             ),
         )
@@ -616,8 +530,3 @@ def _wake_request() -> int | str:
 
 class _Aborted(Exception):
     pass
-
-
-def _toolpath(u: np.ndarray, job_id: str, cycle: int) -> m.Toolpath:
-    z = chebyshev.evaluate(u)
-    return m.Toolpath(job_id=job_id, cycle=cycle, y_mm=chebyshev.y_grid(), z_mm=z, coeffs=np.asarray(u, dtype=float))

@@ -74,7 +74,7 @@ def test_dry_run_with_a_bad_plan_is_exit_2_and_starts_nothing(tmp_path):
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_the_plan_picks_the_condensed_qp_solver(solver, tmp_path):
-    from cellrt.runtime import make_mpc
+    from cellrt.cycle.controller import make_mpc
     from cellrt.twin import twinfile
 
     text = GOOD.replace("[mpc]\n", f'[mpc]\nsolver = "{solver}"\n', 1)

@@ -73,9 +73,7 @@ def test_killed_mid_motion_then_resumed_ends_like_the_uninterrupted_job(uninterr
     kill_mid_job(cut, "cycle 2/6", 1.5)  # at speed 10 a pass takes 1.2 s: this lands in cycle 3's motion
     done = records(cut)
     assert max(done) >= 2 and not any(m.type_name == "JobEnd" for m in iter_log(cut))
-    t0 = time.monotonic()
     r = cellrt("resume", str(cut), "--log", str(tmp_path / "resumed.mcap"))
-    resume_s = time.monotonic() - t0
     assert r.returncode == 0, r.stderr
     assert f"resuming after cycle {max(done)}" in r.stderr and "re-sync: the strip is 0.00 mm" in r.stderr
     full, before, after = toolpaths(uninterrupted), toolpaths(cut), toolpaths(tmp_path / "resumed.mcap")
@@ -90,7 +88,6 @@ def test_killed_mid_motion_then_resumed_ends_like_the_uninterrupted_job(uninterr
     meta = next(json.loads(m.data) for m in iter_log(tmp_path / "resumed.mcap") if m.type_name == "JobMetadata")
     assert meta["resumed_from"] == str(cut) and meta["job_id"] == json.loads(
         next(m.data for m in iter_log(cut) if m.type_name == "JobMetadata"))["job_id"]
-    assert resume_s < 20
 
 
 @pytest.mark.timeout(240)

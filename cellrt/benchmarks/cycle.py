@@ -1,10 +1,10 @@
 """Computation per cycle, and a whole dry run.
 
-cycle: snapshot in -> next toolpath out, on the runtime's own code path:
-    geometry (markers -> deflection) + lift + trigger check + RLS update of B +
-    re-condense + MPC solve + publishing the records on a real bus (in-process router),
-measured over many cycles of markers from the surrogate plant, on the default plan and twin;
-    with the MPC solve alone on the real twin's QPs, and how many of them DAQP left to OSQP.
+cycle: snapshot in -> next toolpath out, on the runtime's own decision code: geometry (markers ->
+    deflection), then the FormingController the runtime uses (lift, trigger check, RLS update of B,
+    re-condense, MPC solve, the toolpath check), measured over many cycles of markers from the
+    surrogate plant, on the default plan and twin; with the MPC solve alone on the real twin's QPs,
+    and how many of them DAQP left to OSQP. Publishing the records is the bus benchmark's figure.
 dry_run: wall time of `cellrt dry-run` (6 cycles), process start-up included.
 """
 
@@ -24,47 +24,39 @@ PLAN = "plans/large-deformation.toml"
 
 
 def _cycle(report, n: int = 120) -> dict[str, float]:
+    from cellrt import geometry
     from cellrt import messages as m
     from cellrt import plan as planlib
-    from cellrt.bus import Bus, BusConfig
-    from cellrt.runtime import Runtime
+    from cellrt.cycle.controller import FormingController
     from cellrt.twin import twinfile
     from fakes.plant import Plant
 
     plan = planlib.load(PLAN)
     twin = twinfile.load(plan.twin_path)
-    ep = procs.free_endpoint()
     rng = np.random.default_rng(0)
-    times: list[float] = []
-    with Bus(BusConfig.router(ep), plan.job.cell_id, "runtime") as bus:
-        rt = Runtime(plan, twin, bus, adapt=True)
-        solves: list = []  # every MPC answer, to count those DAQP could not give (OSQP took over)
-        solve = rt.mpc.solve
+    ctl = FormingController(plan, twin, adapt=True)
 
-        def counted(*args, **kwargs):
-            solves.append(solve(*args, **kwargs))
-            return solves[-1]
-
-        rt.mpc.solve = counted
-        plant = Plant(seed=0)
+    def measure(plant: Plant) -> np.ndarray:
         markers = [m.Marker(label=k, position_mm=list(map(float, p)), occluded=o) for k, p, o in plant.markers(rng)]
-        rt._capture_snapshot = None
-        # The first capture and plan (no update yet), as at the start of a job.
-        rt._measured(m.Snapshot(deflection_mm=[0.0] * 8, markers=markers))
-        rt._plan()
-        for i in range(n):
-            if i % 6 == 0:
-                plant = Plant(seed=i)
-            plant.run_cycle(rt.toolpath_applied)
-            markers = [m.Marker(label=k, position_mm=list(map(float, p)), occluded=o) for k, p, o in plant.markers(rng)]
-            snap = m.Snapshot(deflection_mm=[0.0] * 8, markers=markers)
-            t0 = time.perf_counter()
-            rt._measured(snap)
-            rt.cycle += 1
-            rt._update()
-            rt._plan()
-            times.append((time.perf_counter() - t0) * 1e3)
+        return geometry.deflection_from_markers(markers)[0]
+
+    times: list[float] = []
+    plant = Plant(seed=0)
+    # The first capture and plan (no update yet), as at the start of a job.
+    ctl.observe(measure(plant))
+    moves = [ctl.plan_next()]  # every MPC answer, to count those DAQP could not give (OSQP took over)
+    for i in range(n):
+        if i % 6 == 0:
+            plant = Plant(seed=i)
+        plant.run_cycle(ctl.toolpath_applied)
+        t0 = time.perf_counter()
+        ctl.observe(measure(plant))
+        ctl.begin_cycle()
+        ctl.update()
+        moves.append(ctl.plan_next())
+        times.append((time.perf_counter() - t0) * 1e3)
     report(f"cycle: {n} cycles computed")
+    solves = [mv.result for mv in moves]
     return {
         "compute_p50_ms": procs.percentile(times, 50),
         "compute_p99_ms": procs.percentile(times, 99),

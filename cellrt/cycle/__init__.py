@@ -1,0 +1,1 @@
+"""The forming cycle: its decisions (controller.py)."""

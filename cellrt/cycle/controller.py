@@ -1,0 +1,247 @@
+"""The cycle's decisions, as one object: plan, update, should-stop and restore, from measurements.
+
+The loop (docs/method.md, the planner and the online update):
+    measure x_k -> compare with the twin's prediction -> RLS update of B when a trigger fires ->
+    stop if max |x_k - r| < tolerance or k = max cycles -> plan with the MPC from z_k = lift(x_k)
+    -> run only the first toolpath (receding horizon)
+
+No bus, no threads, no clock but the solver's own timing: the runtime sequences the devices around
+a `FormingController`, `cellrt replay` feeds one the logged measurements, and the cycle benchmark
+drives one with the surrogate's markers. So "replay makes the same decisions" holds by
+construction: there is one implementation of every decision.
+
+Planning is cold (no warm start): a plan then depends only on the state and B, never on solver
+history, so a replayed or resumed job makes the same decision (warm starting saves < 1 ms).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cellrt import messages as m
+from cellrt.errors import BadInput
+from cellrt.mpc import CondensedMpc, MpcLimits, MpcResult, MpcWeights
+from cellrt.safety import toolpath_problem
+from cellrt.twin import chebyshev
+from cellrt.twin.lift import Twin
+from cellrt.twin.rls import Decision, Rls, RlsConfig, decide
+
+
+def make_mpc(plan: Any, twin: Twin) -> CondensedMpc:
+    """The plan's [mpc] and [envelope] as the condensed MPC on this twin."""
+    mp, env = plan.mpc, plan.envelope
+    # Q = diag(q_lifted for the observables, q_reduced for the PCA states), Q_N = terminal_scale Q.
+    q = np.concatenate([np.full(twin.d_z - len(mp.q_reduced), mp.q_lifted), np.asarray(mp.q_reduced, dtype=float)])
+    weights = MpcWeights(q=q, qn=mp.terminal_scale * q, r=np.full(twin.p, mp.r))
+    limits = MpcLimits(
+        z_min_mm=env.z_min_mm,
+        z_max_mm=env.z_max_mm,
+        coeff_min_mm=np.asarray(mp.coeff_min_mm),
+        coeff_max_mm=np.asarray(mp.coeff_max_mm),
+        end_margin_mm=mp.end_margin_mm,
+        max_change_mm=mp.max_change_mm,
+    )
+    return CondensedMpc(twin.A, twin.B, horizon=mp.horizon, limits=limits, weights=weights, u_scale=twin.u_scale,
+                        solver=mp.solver)
+
+
+def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:
+    """The twin fits the cell and the plan: BadInput (naming `where`) if not."""
+    if twin.n_x != m.N_TRACKERS:
+        raise BadInput(where, f"twin has {twin.n_x} trackers, the cell measures {m.N_TRACKERS}")
+    if twin.p != m.N_CHEB:
+        raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
+    if len(plan.mpc.q_reduced) != twin.r:
+        raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
+
+
+def rls_config(plan: Any) -> RlsConfig:
+    """The plan's [adaptation] as the RLS takes it."""
+    a = plan.adaptation
+    return RlsConfig(
+        forgetting=a.forgetting,
+        p0=a.p0,
+        p_trace_cap=a.max_p_trace,
+        error_threshold_mm=a.error_trigger_mm,
+        stagnation_threshold_mm=a.stagnation_mm,
+    )
+
+
+def toolpath_message(u: np.ndarray, job_id: str, cycle: int) -> m.Toolpath:
+    """The toolpath of Chebyshev coefficients `u` (mm) on the cell's 20-point grid."""
+    z = chebyshev.evaluate(u)
+    return m.Toolpath(job_id=job_id, cycle=cycle, y_mm=chebyshev.y_grid(), z_mm=z, coeffs=np.asarray(u, dtype=float))
+
+
+@dataclass
+class Move:
+    """The next toolpath and what the twin expects of it."""
+
+    cycle: int  # the cycle this toolpath forms
+    coeffs_mm: np.ndarray  # the applied Chebyshev coefficients (the plan's first move)
+    toolpath_mm: np.ndarray  # (20,) z on the toolpath grid
+    predicted_mm: np.ndarray  # the twin's prediction of the shape after this cycle
+    predicted_reduced: np.ndarray  # the same in the twin's reduced (PCA) coordinates
+    horizon_mm: list[np.ndarray]  # the decoded predictions after each planned move
+    result: MpcResult  # the whole plan
+    problem: str = ""  # why this toolpath must not run ('' if it may): never expected, never ignored
+
+
+@dataclass
+class Update:
+    """What one measured cycle did to the twin."""
+
+    cycle: int
+    decision: Decision
+    updated: bool = False
+    delta_b: np.ndarray | None = None
+    model_fault: str = ""  # non-empty: the prediction is beyond the plan's limit; B was left alone
+
+
+@dataclass
+class Stop:
+    stop: bool
+    reason: str  # "tolerance" | "max_cycles" | ""
+    max_error_mm: float
+
+
+@dataclass
+class Restored:
+    """What a resumed job knows after its last completed cycle (from cellrt.resume.ResumePoint)."""
+
+    cycle: int
+    measured_mm: list[np.ndarray]  # cycles 0..cycle
+    last_toolpath_mm: np.ndarray | None
+    b_after: dict[int, np.ndarray] = field(default_factory=dict)  # B after the RLS update of cycle k
+    b: np.ndarray | None = None
+    p: np.ndarray | None = None
+    rls_updates: int = 0
+
+
+class FormingController:
+    """The state of one forming job's decisions; each method is one decision of the cycle."""
+
+    def __init__(self, plan: Any, twin: Twin, adapt: bool, *, warm_start: bool = False) -> None:
+        self.plan = plan
+        # The runtime always plans cold; a replay of a log made by a runtime that warm-started
+        # from its previous plan needs the same to make the same decisions.
+        self.warm_start = warm_start
+        self.base_twin = twin
+        self.twin = twin
+        self.adapt = adapt
+        self.mpc = make_mpc(plan, twin)
+        self.rls = Rls(B=twin.B, config=rls_config(plan))
+        self.target = np.asarray(plan.target.deflection_mm, dtype=float)
+        self.z_target = twin.lift(self.target)
+        self.cycle = 0
+        self.x: np.ndarray | None = None
+        self.x_prev: np.ndarray | None = None
+        self.pred: np.ndarray | None = None
+        self.u_applied: np.ndarray | None = None
+        self.toolpath_applied: np.ndarray | None = None
+
+    # --- measurements ---------------------------------------------------------------------
+
+    def observe(self, x_mm: np.ndarray) -> None:
+        """A measured shape: the current one becomes the previous one."""
+        self.x_prev, self.x = self.x, np.asarray(x_mm, dtype=float)
+
+    def max_error_mm(self) -> float:
+        assert self.x is not None, "no measurement yet"
+        return float(np.max(np.abs(self.x - self.target)))
+
+    # --- decisions -------------------------------------------------------------------------
+
+    def should_stop(self) -> Stop:
+        err = self.max_error_mm()
+        if err < self.plan.job.tolerance_mm:
+            return Stop(True, "tolerance", err)
+        if self.cycle >= self.plan.job.max_cycles:
+            return Stop(True, "max_cycles", err)
+        return Stop(False, "", err)
+
+    def plan_next(self, job_id: str = "") -> Move:
+        """Plan from the current measurement; raises MpcError when no plan exists.
+
+        The move is taken as the one to run: its toolpath, coefficients and prediction become the
+        applied ones (what the next update compares with).
+        """
+        assert self.x is not None, "no measurement to plan from"
+        z0 = self.twin.lift(self.x)
+        prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
+        res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev, warm_start=self.warm_start)
+        u = res.first_coeffs_mm
+        tp = toolpath_message(u, job_id, self.cycle + 1)
+        problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
+        z1 = self.twin.step(z0, u)
+        move = Move(
+            cycle=self.cycle + 1, coeffs_mm=np.asarray(u, dtype=float), toolpath_mm=np.asarray(tp.z_mm, dtype=float),
+            predicted_mm=self.twin.decode(z1), predicted_reduced=self.twin.reduced(z1),
+            horizon_mm=[self.twin.decode(z) for z in res.z_pred[1:]], result=res, problem=problem,
+        )
+        self.pred, self.u_applied, self.toolpath_applied = move.predicted_mm, move.coeffs_mm, move.toolpath_mm
+        return move
+
+    def begin_cycle(self) -> int:
+        """The planned move is about to run: from here on everything belongs to the next cycle."""
+        self.cycle += 1
+        return self.cycle
+
+    def update(self) -> Update:
+        """Compare the measurement with the prediction, and adapt B if a trigger fires."""
+        assert self.x is not None and self.x_prev is not None and self.pred is not None and self.u_applied is not None
+        a = self.plan.adaptation
+        d = decide(self.x, self.pred, self.x_prev, a.error_trigger_mm, a.stagnation_mm)
+        out = Update(self.cycle, d)
+        limit = self.plan.motion.max_model_error_mm
+        if limit is not None and d.max_error_mm > limit:
+            out.model_fault = (f"the twin's prediction is {d.max_error_mm:.2f} mm off the measurement "
+                               f"(limit {limit} mm): the model no longer describes the strip")
+            return out
+        if self.adapt and d.update:
+            out.delta_b = self.rls.update_from_measurement(self.twin, self.x_prev, self.u_applied, self.x)
+            self.set_b(self.rls.B)
+            out.updated = True
+        return out
+
+    def set_b(self, b: np.ndarray) -> None:
+        """B changed (an RLS update, or a resumed job's B from its log): the twin and the MPC follow."""
+        self.twin = self.base_twin.with_B(b)
+        self.mpc.set_b(b)
+
+    def expect(self, cycle: int, predicted_mm: np.ndarray, coeffs_mm: np.ndarray, toolpath_mm: np.ndarray) -> None:
+        """A move that ran without this controller planning it (a resumed job's interrupted toolpath)."""
+        self.cycle = cycle
+        self.pred = np.asarray(predicted_mm, dtype=float)
+        self.u_applied = np.asarray(coeffs_mm, dtype=float)
+        self.toolpath_applied = np.asarray(toolpath_mm, dtype=float)
+
+    def restore(self, r: Restored) -> None:
+        """The state after a log's last completed cycle, with the planner's history replayed.
+
+        The same B updates and solves in the same order: a solver keeps state between solves
+        (OSQP's step size among it), so this is what makes the next plan the one the job would have
+        made.
+        """
+        for b in r.b_after.values():
+            if b.shape != self.base_twin.B.shape:
+                raise ValueError(f"B in the log is {b.shape}, the twin's is {self.base_twin.B.shape}")
+        self.cycle = r.cycle
+        self.x = np.asarray(r.measured_mm[-1], dtype=float)
+        self.x_prev = np.asarray(r.measured_mm[-2], dtype=float) if len(r.measured_mm) > 1 else None
+        if r.last_toolpath_mm is not None:
+            self.toolpath_applied = np.asarray(r.last_toolpath_mm, dtype=float)
+        for j, x in enumerate(r.measured_mm[:-1]):
+            if j in r.b_after:
+                self.set_b(r.b_after[j])
+            self.mpc.solve(self.twin.lift(np.asarray(x)), self.z_target, warm_start=False)
+        if r.cycle in r.b_after:
+            self.set_b(r.b_after[r.cycle])
+        if r.b is not None:
+            self.rls.B = r.b.copy()
+            if r.p is not None:
+                self.rls.P = r.p.copy()
+            self.rls.updates = r.rls_updates

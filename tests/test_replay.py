@@ -88,3 +88,16 @@ def test_attached_twin_is_used_when_the_path_is_gone(log, tmp_path) -> None:
 
     r = replay.replay(rewrite(log, tmp_path / "moved.mcap", moved))
     assert r["identical"] and "attachment twin.npz" in r["twin"]["source"]
+
+
+def test_a_log_recorded_before_the_decision_core_still_replays_identical(capsys) -> None:
+    """tests/fixtures/large-deformation-2026-12.mcap was recorded by the runtime before its decisions
+    moved into cellrt/cycle/controller.py (6 cycles, 4 RLS updates, the twin attached). Every later
+    runtime must make the same decisions from it, or say why."""
+    fixture = ROOT / "tests" / "fixtures" / "large-deformation-2026-12.mcap"
+    code, out, _ = run_cli(["replay", str(fixture), "--json"], capsys)
+    r = json.loads(out)
+    assert code == 0 and r["identical"], r["differences"]
+    assert len(r["cycles"]) == 6
+    assert sum(bool(c["replayed"]["rls_updated"]) for c in r["cycles"]) == 4
+    assert "attachment" in r["twin"]["source"]  # the file the job ran with is not in this repository

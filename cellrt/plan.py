@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
+from cellrt.contracts import MAX_FORCE_LIMIT_N, MAX_FRAMES
 from cellrt.errors import BadInput
 from cellrt.machine import DEFAULT_TIMEOUTS_S
 from cellrt.messages import N_TOOLPATH, N_TRACKERS
@@ -77,8 +78,9 @@ class EnvelopeSection(_S, kw_only=True):
 
 
 class MotionSection(_S, kw_only=True):
-    force_limit_n: PosFloat = 400.0
-    capture_frames: Annotated[int, Meta(ge=1, le=1000)] = 10
+    # The arm's and the Vicon's command contracts bound these: a plan outside them is refused here, at load.
+    force_limit_n: Annotated[float, Meta(gt=0, le=MAX_FORCE_LIMIT_N)] = 400.0
+    capture_frames: Annotated[int, Meta(ge=1, le=MAX_FRAMES)] = 10
     max_model_error_mm: PosFloat | None = None
     resync_limit_mm: PosFloat = 3.0  # a resumed job continues only if the strip is where the log says
 

@@ -281,6 +281,69 @@ def deflection_from_markers(
     return m.deflection_mm.copy(), diag
 
 
+def missing_edges(markers: Markers, layout: Layout = DEFAULT_LAYOUT) -> list[str]:
+    """The tracker markers absent from a tracker pair whose other edge is seen: the midline there
+    comes from one edge alone. (A pair with both edges gone is no midline: `midline` refuses it.)"""
+    seen = visible_markers(markers)
+    out = []
+    for i in range(1, len(layout.tracker_y_mm) + 1):
+        left, right = f"T{i}L", f"T{i}R"
+        if (left in seen) != (right in seen):
+            out.append(right if left in seen else left)
+    return out
+
+
+def _rigid(p: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform best mapping points p (n, 3) onto w (n, 3), n >= 3 (Kabsch)."""
+    pc, wc = p.mean(axis=0), w.mean(axis=0)
+    u, _, vt = np.linalg.svd((p - pc).T @ (w - wc))
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    t = np.eye(4)
+    t[:3, :3] = rot
+    t[:3, 3] = wc - rot @ pc
+    return t
+
+
+def layout_in_world(gripper_markers: Mapping[str, Sequence[float] | np.ndarray],
+                    layout: Layout = DEFAULT_LAYOUT) -> dict[str, np.ndarray]:
+    """Where a flat strip's tracker markers would be in the world, placed by the gripper's markers
+    (G1..G3, all three needed): the first guess for labelling unlabelled markers."""
+    names = [k for k, _ in layout.gripper_mm]
+    missing = [k for k in names if k not in gripper_markers]
+    if missing:
+        raise BadInput(missing[0], f"gripper marker missing or occluded (missing: {', '.join(missing)})")
+    t = _rigid(np.stack([layout.nominal(k) for k in names]),
+               np.stack([np.asarray(gripper_markers[k], dtype=float) for k in names]))
+    trackers = tracker_labels(len(layout.tracker_y_mm))
+    world = to_world(t, np.stack([layout.nominal(k) for k in trackers]))
+    return {k: world[i] for i, k in enumerate(trackers)}
+
+
+def assign_unlabelled(points: Sequence[Sequence[float]] | np.ndarray, expected: Mapping[str, np.ndarray],
+                      gate_mm: float) -> dict[str, np.ndarray]:
+    """Labels for unlabelled markers: each expected label takes the nearest point, nearest pairs first,
+    one point per label and one label per point; a label with no point within gate_mm stays unassigned
+    (occluded), and so does a point near no expected marker (a stray reflection)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    labels = list(expected)
+    if not len(pts) or not labels:
+        return {}
+    exp = np.stack([np.asarray(expected[k], dtype=float) for k in labels])
+    dist = np.linalg.norm(exp[:, None, :] - pts[None, :, :], axis=2)
+    out: dict[str, np.ndarray] = {}
+    used_pts: set[int] = set()
+    for flat in np.argsort(dist, axis=None):
+        i, j = divmod(int(flat), len(pts))
+        if dist[i, j] > gate_mm:
+            break
+        if labels[i] in out or j in used_pts:
+            continue
+        out[labels[i]] = pts[j].copy()
+        used_pts.add(j)
+    return out
+
+
 def pose_matrix(xyz_mm: Sequence[float], rpy_deg: Sequence[float]) -> np.ndarray:
     """4x4 transform from a translation (mm) and roll-pitch-yaw (deg, R = Rz(yaw) Ry(pitch) Rx(roll))."""
     r, p, y = (math.radians(a) for a in rpy_deg)

@@ -111,13 +111,29 @@ class GripperSection(_S, kw_only=True):
 
 class ViconSection(_S, kw_only=True):
     host: Host
+    # How Tracker is set up to label the markers (docs/vicon.md):
+    #   coupon:     the whole strip (T1L..T8R, G1..G3) as one subject, `subject`;
+    #   pairs:      one small rigid subject per tracker pair (T1..T8) and one for the gripper markers;
+    #   unlabelled: only the gripper is a subject; the strip's markers come unlabelled and are named
+    #               by the geometry (nearest expected position: the previous capture, else the layout).
+    mode: Literal["coupon", "pairs", "unlabelled"] = "coupon"
     subject: Annotated[str, Meta(min_length=1, max_length=64)] = "coupon"
+    gripper_subject: Annotated[str, Meta(min_length=1, max_length=64)] = "gripper"
     connect_timeout_s: PosFloat = 5.0
     frame_timeout_s: PosFloat = 1.0
-    settle_frames: Annotated[int, Meta(ge=0, le=1000)] = 3
+    # After a server restart the driver connects again, retrying with backoff for this long.
+    reconnect_timeout_s: PosFloat = 5.0
+    # The released strip springs back and rings: wait this long (in frames at the server's own rate).
+    settle_s: Annotated[float, Meta(ge=0, le=10)] = 0.2
     occlusion_retries: Annotated[int, Meta(ge=0, le=20)] = 3
     outlier_mm: PosFloat = 1.5
     max_spread_mm: PosFloat = 1.0
+    # More of the samples than this rejected as outliers means no average is trustworthy.
+    max_rejected_fraction: Annotated[float, Meta(ge=0, le=0.5)] = 0.1
+    # A strip moving faster than this (the mean marker velocity over the capture) is not a snapshot.
+    max_speed_mm_s: PosFloat = 5.0
+    # unlabelled: the farthest a marker may be from where it is expected and still get that label.
+    assign_gate_mm: PosFloat = 15.0
     max_frames: Annotated[int, Meta(ge=1, le=1000)] = 1000
 
 

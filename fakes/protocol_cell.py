@@ -52,7 +52,7 @@ def free_loopback_host(exclude: set[str] | None = None, ports: tuple[int, ...] =
 
 
 def protocol_cell_file(ur_host: str, vicon_host: str, cell_id: str, feed_mm_s: float,
-                       z_limits_mm: tuple[float, float] = (-60.0, 20.0), **arm: Any) -> str:
+                       z_limits_mm: tuple[float, float] = (-60.0, 20.0), vicon_mode: str = "coupon", **arm: Any) -> str:
     """The cell file text for a protocol cell (the same schema as plans/cell.toml)."""
     # servo_stale_s, watchdog_hz: the fake controller and the driver are Python processes on a shared
     # machine, whose 2 ms stream often slips by a few ms and whose heartbeat can stall for 100 ms;
@@ -83,10 +83,11 @@ confirm_timeout_s = 2.0
 
 [vicon]
 host = "{vicon_host}"
+mode = "{vicon_mode}"
 subject = "coupon"
 connect_timeout_s = 5.0
 frame_timeout_s = 1.0
-settle_frames = 3
+settle_s = 0.03
 occlusion_retries = 3
 """
 
@@ -98,6 +99,8 @@ class ProtocolCellConfig(FakeCellConfig):
     work_dir: Path | None = None
     drivers: tuple[str, ...] = topics.DRIVERS
     arm_options: dict[str, Any] = field(default_factory=dict)
+    vicon_mode: str = "coupon"  # how the fake Tracker labels the markers (and the cell file says so)
+    vicon_rate_hz: float = 100.0
 
 
 @dataclass
@@ -143,14 +146,16 @@ def start_fakes(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float =
     # controller: the cell file's 0.25 s frozen-stream bound (and its 3 ms bound on the state a servoL
     # is sent on) would fault whole jobs on a busy machine.
     arm = {"stale_state_s": 1.0, "servo_stale_s": 0.25, **cfg.arm_options}
-    cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, **arm))
+    cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, cfg.vicon_mode,
+                                            **arm))
     common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id]
     group.start("plant", ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed",
                           str(cfg.seed), "--coupon", str(cfg.coupon),
                           *(["--state-file", str(cfg.state_file)] if cfg.state_file else [])])
     group.start("ur-controller", ["-m", "fakes.ur_controller", "--host", ur_host, *common,
                                   "--frame", json.dumps(FRAME), "--pins", PINS])
-    group.start("vicon-server", ["-m", "fakes.vicon_server", "--host", vicon_host, *common])
+    group.start("vicon-server", ["-m", "fakes.vicon_server", "--host", vicon_host, *common, "--mode", cfg.vicon_mode,
+                                 "--rate", str(cfg.vicon_rate_hz)])
     with Bus(BusConfig.client(cfg.endpoint), cfg.cell_id, "launcher") as bus:
         if bus.wait_for({"plant"}, timeout_s):
             raise CellrtError(f"the fake world did not come up: {_tails(group)}")

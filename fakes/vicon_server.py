@@ -42,9 +42,27 @@ PORT = 801
 CONTROL_PORT = 30011
 OBJECTS = 0x1A2B0001
 OBJECT_ENUMS, REQUEST_FRAME, REQUEST_NEXT_FRAME = 100001, 100002, 100008
-STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS = 1, 2, 5, 6
+STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS, UNLABELED_RECONS = 1, 2, 5, 6, 7
 TICKS_PER_S = 135_000_000
-SUBJECT_ID = 1
+MODES = ("coupon", "pairs", "unlabelled")  # drivers/cellfile.py ViconSection.mode
+GRIPPER_SUBJECT = "gripper"
+
+
+def subjects_for(mode: str, subject: str, labels: list[str]) -> list[tuple[str, list[str]]]:
+    """The subjects Tracker streams for a capture mode: (name, marker labels), in subject-id order.
+
+    coupon: the whole strip as one subject; pairs: one small rigid subject per tracker pair (T1..T8)
+    and one for the gripper; unlabelled: only the gripper is a subject, the strip's markers come
+    unlabelled."""
+    grip = [k for k in labels if k.startswith("G")]
+    if mode == "coupon":
+        return [(subject, labels)]
+    if mode == "pairs":
+        pairs = sorted({k[:-1] for k in labels if k.startswith("T")}, key=lambda t: int(t[1:]))
+        return [(t, [f"{t}L", f"{t}R"]) for t in pairs] + [(GRIPPER_SUBJECT, grip)]
+    if mode == "unlabelled":
+        return [(GRIPPER_SUBJECT, grip)]
+    raise ValueError(f"unknown subject mode {mode!r} (one of {', '.join(MODES)})")
 
 
 def block(enum: int, body: bytes) -> bytes:
@@ -57,26 +75,51 @@ def string(s: str) -> bytes:
 
 
 def object_enums() -> bytes:
-    enums = sorted([STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS])
+    enums = sorted([STREAM_INFO, SUBJECT_INFO, FRAME_INFO, LABELED_RECONS, UNLABELED_RECONS])
     return block(OBJECTS, block(OBJECT_ENUMS, struct.pack("<I", len(enums)) + b"".join(struct.pack("<I", e) for e in enums)))
 
 
-def frame_packet(frame_id: int, rate_hz: float, subject: str, labels: list[str],
-                 markers: dict[str, tuple[float, float, float]]) -> bytes:
-    """One frame: the subject's markers (ids = index + 1) and the positions of those seen."""
-    stream = block(STREAM_INFO, struct.pack("<q", int(TICKS_PER_S / rate_hz)))
-    info = struct.pack("<I", SUBJECT_ID) + string(subject)
-    info += struct.pack("<I", 0)  # no segments: a marker-only subject
-    info += struct.pack("<I", len(labels)) + b"".join(struct.pack("<I", i + 1) + string(k) for i, k in enumerate(labels))
-    info += struct.pack("<I", 0)  # no attachments
+def frame_packet(frame_id: int, rate_hz: float, subjects: list[tuple[str, list[str]]],
+                 markers: dict[str, tuple[float, float, float]],
+                 unlabelled: list[tuple[float, float, float]] = ()) -> bytes:  # type: ignore[assignment]
+    """One frame: each subject's markers (subject ids = index + 1, marker ids = index + 1), the positions
+    of the labelled markers seen, and the unlabelled ones (no name, no subject)."""
+    body = block(STREAM_INFO, struct.pack("<q", int(TICKS_PER_S / rate_hz)))
     recons = []
-    for i, k in enumerate(labels):
-        if k in markers:
-            x, y, z = markers[k]
-            recons.append(struct.pack("<IId3d9dI", SUBJECT_ID, i + 1, 7.0, x, y, z, *([0.0] * 9), i + 1))
-    body = stream + block(SUBJECT_INFO, info) + block(FRAME_INFO, struct.pack("<I", frame_id))
+    for sid, (name, labels) in enumerate(subjects, start=1):
+        info = struct.pack("<I", sid) + string(name)
+        info += struct.pack("<I", 0)  # no segments: a marker-only subject
+        info += struct.pack("<I", len(labels)) + b"".join(struct.pack("<I", i + 1) + string(k) for i, k in enumerate(labels))
+        info += struct.pack("<I", 0)  # no attachments
+        body += block(SUBJECT_INFO, info)
+        for i, k in enumerate(labels):
+            if k in markers:
+                x, y, z = markers[k]
+                recons.append(struct.pack("<IId3d9dI", sid, i + 1, 7.0, x, y, z, *([0.0] * 9), 100 * sid + i + 1))
+    body += block(FRAME_INFO, struct.pack("<I", frame_id))
     body += block(LABELED_RECONS, struct.pack("<I", len(recons)) + b"".join(recons))
+    free = [struct.pack("<d3d9dI", 7.0, *xyz, *([0.0] * 9), 1000 + j) for j, xyz in enumerate(unlabelled)]
+    body += block(UNLABELED_RECONS, struct.pack("<I", len(free)) + b"".join(free))
     return block(OBJECTS, body)
+
+
+def bent_beyond(seen: dict[str, tuple[float, float, float]], limit_mm: float) -> bool:
+    """Would Tracker's rigid whole-coupon subject fail to fit? True when a tracker marker is more than
+    limit_mm from where the flat strip, placed by the reference markers, puts it."""
+    import numpy as np
+
+    from cellrt import geometry
+
+    try:
+        t = geometry.coupon_frame(seen)
+    except Exception:  # reference markers missing: no fit at all
+        return True
+    for k, xyz in seen.items():
+        if k.startswith("T"):
+            local = geometry.to_coupon(t, np.asarray(xyz, dtype=float))
+            if float(np.linalg.norm(local - geometry.DEFAULT_LAYOUT.nominal(k))) > limit_mm:
+                return True
+    return False
 
 
 class Client:
@@ -101,9 +144,23 @@ class Client:
 
 class ViconServer:
     def __init__(self, host: str, source: Any, subject: str = "coupon", rate_hz: float = 100.0,
-                 control_port: int = CONTROL_PORT) -> None:
+                 control_port: int = CONTROL_PORT, mode: str = "coupon", lose_labels_mm: float | None = None,
+                 seed: int = 0) -> None:
+        import random
+
+        if not 1.0 <= rate_hz <= 2000.0:
+            raise ValueError(f"rate must be 1..2000 Hz, got {rate_hz}")
         self.host, self.source, self.subject, self.rate_hz = host, source, subject, rate_hz
         self.control_port = control_port
+        self.mode = mode
+        subjects_for(mode, subject, [])  # an unknown mode fails here, not in the camera thread
+        # The whole-coupon subject loses its labels when the strip bends more than this from flat (mm).
+        self.lose_labels_mm = lose_labels_mm
+        self.labels_lost = 0  # frames sent with the strip's labels lost
+        self.unlabel: set[str] = set()  # markers sent unlabelled (Tracker lost their labels)
+        self.rng = random.Random(seed)
+        self.requests = 0  # RequestFrame / RequestNextFrame received, all clients
+        self.frames_sent = 0
         self.labels: list[str] = []
         self.latest = b""
         self.frame_id = 0
@@ -165,15 +222,25 @@ class ViconServer:
                     self.occlude_for[label] -= 1
                     continue
                 seen[label] = tuple(float(v) for v in xyz)
+            subjects = subjects_for(self.mode, self.subject, self.labels)
+            labelled = {k for _, labels in subjects for k in labels}
+            lost = set(self.unlabel)
+            if self.mode == "coupon" and self.lose_labels_mm is not None and bent_beyond(seen, self.lose_labels_mm):
+                lost |= {k for k in seen if k.startswith("T")}
+                self.labels_lost += 1
+            free = [xyz for k, xyz in seen.items() if k not in labelled or k in lost]
+            self.rng.shuffle(free)  # unlabelled markers come in no particular order
+            named = {k: xyz for k, xyz in seen.items() if k in labelled and k not in lost}
             with self.cond:
                 self.frame_id += 1
-                self.latest = frame_packet(self.frame_id, self.rate_hz, self.subject, self.labels, seen)
+                self.latest = frame_packet(self.frame_id, self.rate_hz, subjects, named, free)
                 self.cond.notify_all()
             if not self.silent:
                 for c in list(self.clients):
                     if c.streaming or c.want_next:
                         c.want_next = False
                         c.send(self.latest)
+                        self.frames_sent += 1
 
     # clients ----------------------------------------------------------------------------------
 
@@ -204,6 +271,8 @@ class ViconServer:
             i += 8 + length
             if self.silent:
                 continue
+            if enum in (REQUEST_FRAME, REQUEST_NEXT_FRAME):
+                self.requests += 1
             if enum == REQUEST_FRAME:
                 client.streaming = bool(payload[0]) if payload else False
                 with self.cond:
@@ -230,6 +299,11 @@ class ViconServer:
         elif word == "clear":
             self.occluded.clear()
             self.occlude_for.clear()
+            self.unlabel.clear()
+        elif word == "unlabel":  # `unlabel T5L,T6R`: Tracker streams these markers without their labels
+            self.unlabel |= {k for k in arg.split(",") if k}
+        elif word == "lose_labels":  # `lose_labels MM` / `lose_labels off`: see bent_beyond
+            self.lose_labels_mm = None if arg == "off" else float(arg)
         elif word == "silent":
             self.silent = arg != "off"
         elif word == "drop":
@@ -237,7 +311,9 @@ class ViconServer:
                 c.close()
         elif word == "status":
             return json.dumps({"frame_id": self.frame_id, "clients": len(self.clients), "labels": len(self.labels),
-                               "occluded": sorted(self.occluded), "errors": self.errors})
+                               "occluded": sorted(self.occluded), "errors": self.errors, "mode": self.mode,
+                               "rate_hz": self.rate_hz, "requests": self.requests, "frames_sent": self.frames_sent,
+                               "labels_lost": self.labels_lost})
         else:
             return f"error unknown command {word!r}"
         return "ok"
@@ -280,7 +356,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cell-id", default="cell1")
     p.add_argument("--standalone-seed", type=int, default=0, help="without --bus: a plant of our own with this seed")
     p.add_argument("--subject", default="coupon")
-    p.add_argument("--rate", type=float, default=100.0)
+    p.add_argument("--rate", type=float, default=100.0, help="camera frame rate (Hz): Tracker runs 100-500")
+    p.add_argument("--mode", choices=MODES, default="coupon", help="how Tracker labels the markers")
+    p.add_argument("--lose-labels-mm", type=float, default=None,
+                   help="coupon mode: the strip's labels are lost while it bends more than this from flat")
     a = p.parse_args(argv)
     from cellrt.bus import Bus, BusConfig, terminate_on_signals
     from cellrt.log import setup_logging
@@ -291,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
             source: Any = WorldSource(stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "vicon-server")))
         else:
             source = PlantSource(a.standalone_seed)
-        serve_until(stop, ViconServer(a.host, source, a.subject, a.rate, a.control_port), a.host)
+        serve_until(stop, ViconServer(a.host, source, a.subject, a.rate, a.control_port, a.mode, a.lose_labels_mm),
+                    a.host)
     return 0
 
 

@@ -33,7 +33,7 @@ def test_the_shipped_cell_file_loads():
         ("home_pose = [0.40, -0.20, 0.30", "home_pose = [400.0, -200.0, 300.0", "arm.home_pose", "metres, not mm"),
         ("free_output = 1 ", "free_output = 0 ", "gripper.free_output", "different digital outputs"),
         ("reference_input = 0 ", "reference_input = 9 ", "gripper.reference_input", "<= 7"),
-        ("settle_frames = 20", "settle_frames = 20\nspeed = 3", "vicon.speed", "unknown key"),
+        ("settle_s = 0.2", "settle_s = 0.2\nspeed = 3", "vicon.speed", "unknown key"),
         ("[vicon]", "[vicon]\nhost2 = 1", "vicon.host2", "unknown key"),
         ("origin_m = [0.40, -0.20, 0.30]", "origin_m = [0.40, nan, 0.30]", "arm.toolpath_frame.origin_m", "finite"),
     ],

@@ -70,12 +70,15 @@ def robust_average(samples: dict[str, list[np.ndarray]], outlier_mm: float) -> t
     return mean, spread, rejected
 
 
-def strip_speed(tracks: dict[str, list[tuple[float, np.ndarray]]]) -> tuple[float, str, float]:
-    """(speed of the strip in mm/s, fastest marker, its speed) from least-squares velocities.
+def strip_speed(tracks: dict[str, list[tuple[float, np.ndarray]]]) -> tuple[float, float, str, float]:
+    """(speed of the strip in mm/s, its standard error, fastest marker, its speed) from least squares.
 
     The strip's speed is that of the mean of the markers' velocities: one marker's velocity over a
-    0.1 s capture carries a few mm/s of Vicon noise, the mean over 19 markers a fraction of it."""
+    short capture carries the Vicon's noise divided by the capture's time span (10 frames at 500 Hz
+    span 18 ms: about 10 mm/s per marker), the mean over 19 markers a quarter of it. The standard
+    error (from the fits' residuals) says how much of the speed is noise."""
     vel: dict[str, np.ndarray] = {}
+    var: list[float] = []
     for label, tr in tracks.items():
         if len(tr) < 3:
             continue
@@ -85,12 +88,16 @@ def strip_speed(tracks: dict[str, list[tuple[float, np.ndarray]]]) -> tuple[floa
         denom = float(dt @ dt)
         if denom <= 0:
             continue
-        vel[label] = (dt @ (p - p.mean(axis=0))) / denom
+        v = (dt @ (p - p.mean(axis=0))) / denom
+        vel[label] = v
+        resid = p - p.mean(axis=0) - np.outer(dt, v)
+        var.append(float(np.sum(resid**2)) / (3 * max(len(tr) - 2, 1)) / denom)
     if not vel:
-        return 0.0, "", 0.0
+        return 0.0, 0.0, "", 0.0
     mean_v = np.mean(np.stack(list(vel.values())), axis=0)
+    se = float(np.sqrt(np.sum(var))) / len(vel)
     fastest = max(vel, key=lambda k: float(np.linalg.norm(vel[k])))
-    return float(np.linalg.norm(mean_v)), fastest, float(np.linalg.norm(vel[fastest]))
+    return float(np.linalg.norm(mean_v)), se, fastest, float(np.linalg.norm(vel[fastest]))
 
 
 class ViconBackend:
@@ -347,10 +354,11 @@ class ViconBackend:
         if total and rejected / total > cfg.max_rejected_fraction:
             problems.append(f"{rejected} of {total} samples rejected as outliers "
                             f"({100 * rejected / total:.0f} % > {100 * cfg.max_rejected_fraction:.0f} %)")
-        speed, fastest, fastest_v = strip_speed({lb: tracks[lb] for lb in kept})
-        if speed > cfg.max_speed_mm_s:
-            problems.append(f"the strip moves at {speed:.1f} mm/s during the capture (limit {cfg.max_speed_mm_s} mm/s;"
-                            f" fastest {fastest} at {fastest_v:.1f} mm/s)")
+        speed, se, fastest, fastest_v = strip_speed({lb: tracks[lb] for lb in kept})
+        # Refused only when the speed is over the limit beyond its noise (two standard errors).
+        if speed - 2.0 * se > cfg.max_speed_mm_s:
+            problems.append(f"the strip moves at {speed:.1f} ± {se:.1f} mm/s during the capture (limit "
+                            f"{cfg.max_speed_mm_s} mm/s; fastest {fastest} at {fastest_v:.1f} mm/s)")
         if problems:
             return "; ".join(problems), None
         try:

@@ -16,9 +16,17 @@ an occluded marker is simply absent, which the SDK reports as occluded.
 Frames come from the fake world at `--rate` Hz (its `frames` action through fakes.world.PlantLink,
 one frame per period), so what the camera sees is the strip the arm formed.
 
+Subjects (`--mode`, as the cell file's vicon.mode says Tracker is set up): `coupon` (the whole strip as
+one subject), `pairs` (subjects T1..T8 of two markers each and `gripper`), `unlabelled` (the `gripper`
+subject; the strip's markers in UnlabeledRecons, shuffled every frame). `--lose-labels-mm X`: in coupon
+mode, the strip's labels are lost (its markers come unlabelled) while it bends more than X mm from flat,
+as Tracker's rigid subject fit fails on a strongly bent strip.
+
 Control port (default 30011), one command per line: `occlude T3L,T3R` (until `clear`), `occlude_for N
-T3L,..` (the next N frames), `clear`, `silent` / `silent off` (accept clients, send them nothing),
-`drop` (close every client), `status` (one JSON line).
+T3L,..` (the next N frames), `unlabel T5L,..` (sent unlabelled until `clear`), `lose_labels MM|off`,
+`move V|off` (the strip moves along x at V mm/s), `reflect P|0` (a fraction P of marker samples are
+reflections 20 mm off), `clear`, `silent` / `silent off` (accept clients, send them nothing),
+`drop` (close every client), `status` (one JSON line, with the frame requests received and frames sent).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 from fakes.wire import accept_loop, close_socket, recv_exact, serve_control_lines, serve_until
@@ -81,7 +90,7 @@ def object_enums() -> bytes:
 
 def frame_packet(frame_id: int, rate_hz: float, subjects: list[tuple[str, list[str]]],
                  markers: dict[str, tuple[float, float, float]],
-                 unlabelled: list[tuple[float, float, float]] = ()) -> bytes:  # type: ignore[assignment]
+                 unlabelled: Sequence[tuple[float, float, float]] = ()) -> bytes:
     """One frame: each subject's markers (subject ids = index + 1, marker ids = index + 1), the positions
     of the labelled markers seen, and the unlabelled ones (no name, no subject)."""
     body = block(STREAM_INFO, struct.pack("<q", int(TICKS_PER_S / rate_hz)))
@@ -159,6 +168,9 @@ class ViconServer:
         self.labels_lost = 0  # frames sent with the strip's labels lost
         self.unlabel: set[str] = set()  # markers sent unlabelled (Tracker lost their labels)
         self.rng = random.Random(seed)
+        self.drift_mm_s = 0.0  # the whole strip moving along world x at this speed (`move`)
+        self.drift_t0 = 0.0
+        self.reflect_p = 0.0  # each marker sample swapped for a reflection 20 mm off with this probability
         self.requests = 0  # RequestFrame / RequestNextFrame received, all clients
         self.frames_sent = 0
         self.labels: list[str] = []
@@ -215,13 +227,17 @@ class ViconServer:
             if not self.labels:
                 self.labels = [k for k, _, _ in frame]
             seen = {}
+            shift = self.drift_mm_s * (time.monotonic() - self.drift_t0) if self.drift_mm_s else 0.0
             for label, xyz, occ in frame:
                 if occ or label in self.occluded:
                     continue
                 if self.occlude_for.get(label, 0) > 0:
                     self.occlude_for[label] -= 1
                     continue
-                seen[label] = tuple(float(v) for v in xyz)
+                x, y, z = (float(v) for v in xyz)
+                if self.reflect_p and self.rng.random() < self.reflect_p:
+                    z += 20.0
+                seen[label] = (x + shift, y, z)
             subjects = subjects_for(self.mode, self.subject, self.labels)
             labelled = {k for _, labels in subjects for k in labels}
             lost = set(self.unlabel)
@@ -302,6 +318,10 @@ class ViconServer:
             self.unlabel.clear()
         elif word == "unlabel":  # `unlabel T5L,T6R`: Tracker streams these markers without their labels
             self.unlabel |= {k for k in arg.split(",") if k}
+        elif word == "move":  # `move 100`: the whole strip moves along x at 100 mm/s; `move off`
+            self.drift_mm_s, self.drift_t0 = (0.0 if arg == "off" else float(arg)), time.monotonic()
+        elif word == "reflect":  # `reflect 0.5`: that fraction of marker samples are reflections 20 mm off
+            self.reflect_p = float(arg)
         elif word == "lose_labels":  # `lose_labels MM` / `lose_labels off`: see bent_beyond
             self.lose_labels_mm = None if arg == "off" else float(arg)
         elif word == "silent":

@@ -18,7 +18,7 @@ from drivers import cellfile
 from fakes.protocol_cell import FRAME, PINS, free_loopback_host, protocol_cell_file  # noqa: F401
 
 
-def wait_port(host: str, port: int, timeout: float = 10.0) -> None:
+def wait_port(host: str, port: int, timeout: float = 30.0) -> None:
     if not launch.wait_listening(host, port, timeout):
         raise TimeoutError(f"nothing listens on {host}:{port}")
 

@@ -145,7 +145,7 @@ def start_fakes(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float =
     # The fake controller is a Python process sharing two cores with a whole cell, not a real-time
     # controller: the cell file's 0.25 s frozen-stream bound (and its 3 ms bound on the state a servoL
     # is sent on) would fault whole jobs on a busy machine.
-    arm = {"stale_state_s": 1.0, "servo_stale_s": 0.25, **cfg.arm_options}
+    arm = {"stale_state_s": 1.0, "servo_stale_s": 1.0, **cfg.arm_options}
     cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, cfg.vicon_mode,
                                             **arm))
     common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id]

@@ -57,13 +57,16 @@ def test_a_cell_file_for_another_cell_is_bad_input(tmp_path):
     assert code == 2 and "cell.id: is 'cell9', the plan" in text, text
 
 
-@pytest.mark.timeout(90)
-def test_a_whole_job_with_cellrt_run(tmp_path):
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("vicon_mode", ["coupon", "pairs", "unlabelled"])
+def test_a_whole_job_with_cellrt_run(tmp_path, vicon_mode):
+    """Each way a cell sets up Tracker (the cell file's vicon.mode, the fake Tracker labelling alike)."""
     ep = procs.endpoint()
     with ProcessGroup(tmp_path) as group:
         start_router(group, ep)
-        cell = start_fakes(group, ProtocolCellConfig(ep, "cell1", {}, seed=1, work_dir=tmp_path))
-        code, text = run("--cell", str(cell.cell_file), "--bus", ep, "--log", str(tmp_path / "run.mcap"), timeout=80)
+        cell = start_fakes(group, ProtocolCellConfig(ep, "cell1", {}, seed=1, work_dir=tmp_path, vicon_mode=vicon_mode))
+        assert f'mode = "{vicon_mode}"' in cell.cell_file.read_text()
+        code, text = run("--cell", str(cell.cell_file), "--bus", ep, "--log", str(tmp_path / "run.mcap"), timeout=130)
     assert code == 0, text[-3000:]
     assert "preflight: connecting to the arm" in text and ": done" in text
     print(text[-600:], file=sys.stderr)

@@ -9,6 +9,14 @@ driver_period_p99_ms: the period measured at the driver's loop.
 movel_handshake_ms: what one moveL costs beyond its motion (the script's ready/done handshake): the
     price per point of the alternative to streaming, moveL from toolpath point to toolpath point.
 snapshot_latency_ms: one Vicon capture of K = 10 frames at 100 Hz (no settle frames) through the SDK.
+stale_state_to_servo_stop_ms: mid-pass the fake controller's state stream freezes (it still takes
+    commands); from then to the last servoL it receives (median of 5 at 500 Hz, with the cell file's
+    default servo_stale_s of 3 ms; the target is <= 4 ms: the stale bound plus at most one period).
+    stale_false_stops: passes that this busy machine's stream slips stopped before the freeze (retried).
+vicon_capture_s_100hz / _500hz: one capture as the runtime asks for it (K = 10 frames, the cell file's
+    default settle_s of 0.2 s) against a fake Tracker at that rate (median of 5).
+vicon_requests_per_frame: frame requests the fake Tracker received per frame the driver consumed
+    (settle and capture frames) over those captures, the worse of the two rates (target <= 1.5).
 connect_s: a fresh UR connection (receive + control interfaces, script upload) in its child process.
 pstop_to_fault_ms: from the fake controller's protective stop to the driver's Fault message, mid-pass
     (median of a few; the runtime's fault follows over the bus within a millisecond or so).
@@ -33,7 +41,7 @@ from cellrt.benchmarks.procs import percentile, spawn, stop
 K_FRAMES = 10
 
 
-def _wait_port(host: str, port: int, timeout_s: float = 10.0) -> None:
+def _wait_port(host: str, port: int, timeout_s: float = 30.0) -> None:
     if not launch.wait_listening(host, port, timeout_s):
         raise RuntimeError(f"nothing listens on {host}:{port}")
 
@@ -147,12 +155,13 @@ def run(report) -> dict[str, float]:  # noqa: ANN001 - the harness's progress ca
             out["pstop_to_fault_ms"] = float(np.median(lat)) if lat else float("nan")
             out["pstop_to_fault_max_ms"] = float(max(lat)) if lat else float("nan")
             out["connect_s"] = float(np.median(connects))
+            out.update(_stale_state(arm, ur_host, tp, report))
         finally:
             arm.close()
     with _fake("fakes.vicon_server", vicon_host, 30011, "--standalone-seed", "1"):
         v = ViconBackend(None, cell)
         try:
-            v.cfg.settle_frames = 0
+            v.cfg.settle_s = 0.0
             from cellrt import messages as m
 
             cmd = m.Command(job_id="bench", seq=1, deadline_ns=time.time_ns() + 10**10, action="capture",
@@ -167,7 +176,80 @@ def run(report) -> dict[str, float]:  # noqa: ANN001 - the harness's progress ca
             out["vicon_connect_s"] = v.connect_s
         finally:
             v.close()
+    per_frame = []
+    for rate in (100, 500):
+        capture_s, requests = _vicon_capture(cell, vicon_host, rate)
+        out[f"vicon_capture_s_{rate}hz"] = capture_s
+        per_frame.append(requests)
+        report(f"drivers: Vicon capture at {rate} Hz {capture_s:.3f} s, {requests:.3f} requests per frame")
+    out["vicon_requests_per_frame"] = max(per_frame)
     return out
+
+
+def _stale_state(arm, ur_host: str, tp, report) -> dict[str, float]:  # noqa: ANN001 - UrArm, Toolpath, callback
+    """Freeze the state stream mid-pass; how long after it does the controller still get servoL?"""
+    import msgspec
+
+    from drivers.cellfile import ArmSection
+
+    default = next(f.default for f in msgspec.structs.fields(ArmSection) if f.name == "servo_stale_s")
+    kept = arm.cfg.servo_stale_s
+    arm.cfg.servo_stale_s = default
+    lat: list[float] = []
+    false_stops = 0
+    try:
+        for _ in range(15):
+            if len(lat) >= 5:
+                break
+            arm.connect(force=True)  # the last trial's program was stopped on purpose
+            arm.home()
+            th = threading.Thread(target=_swallow, args=(arm.run_toolpath, _cmd(tp, "forward")))
+            th.start()
+            time.sleep(0.3)
+            _control(ur_host, 30010, "freeze_state")
+            th.join(10)
+            after = json.loads(_control(ur_host, 30010, "after_freeze"))
+            _control(ur_host, 30010, "freeze_state off")
+            if after["last_servo_ms"] < 0:  # stopped by a slip of this machine's stream before the freeze
+                false_stops += 1
+                continue
+            lat.append(after["last_servo_ms"])
+    finally:
+        arm.cfg.servo_stale_s = kept
+        _control(ur_host, 30010, "freeze_state off")
+    report(f"drivers: frozen state -> last servoL {np.median(lat) if lat else float('nan'):.2f} ms "
+           f"(servo_stale_s {default * 1e3:.1f} ms; {false_stops} false stops)")
+    return {"stale_state_to_servo_stop_ms": float(np.median(lat)) if lat else float("nan"),
+            "stale_state_to_servo_stop_max_ms": float(max(lat)) if lat else float("nan"),
+            "stale_false_stops": false_stops}
+
+
+def _vicon_capture(cell, host: str, rate: int) -> tuple[float, float]:  # noqa: ANN001 - a CellFile
+    """(median capture time in s, frame requests per consumed frame) against a fake Tracker at `rate`."""
+    import msgspec
+
+    from cellrt import messages as m
+    from drivers.cellfile import ViconSection
+    from drivers.vicon import ViconBackend
+
+    settle = next(f.default for f in msgspec.structs.fields(ViconSection) if f.name == "settle_s")
+    with _fake("fakes.vicon_server", host, 30011, "--standalone-seed", "2", "--rate", str(rate)):
+        v = ViconBackend(None, cell)
+        try:
+            v.cfg.settle_s = settle
+            cmd = m.Command(job_id="bench", seq=1, deadline_ns=time.time_ns() + 10**10, action="capture",
+                            args={"frames": K_FRAMES})
+            times, frames = [], 0
+            before = json.loads(_control(host, 30011, "status"))["requests"]
+            for _ in range(5):
+                t0 = time.perf_counter()
+                res = v.capture(cmd)
+                times.append(time.perf_counter() - t0)
+                frames += (res["frame_numbers"][1] - res["frame_numbers"][0] + 1 + res["settle_frames"]) * res["attempts"]
+            requests = json.loads(_control(host, 30011, "status"))["requests"] - before
+        finally:
+            v.close()
+    return float(np.median(times)), requests / max(frames, 1)
 
 
 def _sleep_loop_p99(n: int = 2000) -> float:

@@ -55,7 +55,7 @@ class Prepared:
 def prepare(opts: DryRunOptions) -> Prepared:
     """Load and check every input; raises BadInput (exit 2) before anything starts."""
     from cellrt.cycle.controller import check_twin_fits, make_mpc
-    from cellrt.mpc import MpcInfeasible
+    from cellrt.planning import MpcInfeasible
     from cellrt.twin import twinfile
     from fakes.plant import PlantParams
 
@@ -104,7 +104,7 @@ def prepare(opts: DryRunOptions) -> Prepared:
 
 def _plan_keys(conflicts: tuple[str, ...]) -> str:
     """The plan keys behind the MPC's conflicting constraint groups (h2, z(0) = 0, has no key)."""
-    from cellrt import mpc
+    from cellrt import planning as mpc
 
     keys = {
         mpc.ENVELOPE: "envelope",

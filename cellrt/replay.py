@@ -191,7 +191,7 @@ class _Replayer:
             self.notes.append(f"the log ends after cycle {k}" + (f" (job {end.outcome})" if end else " (cut off)"))
 
     def _plan(self, c: _Cycle) -> bool:
-        from cellrt.mpc import MpcError
+        from cellrt.planning import MpcError
 
         try:
             move = self.ctl.plan_next()

@@ -30,8 +30,8 @@ from cellrt.contracts import END_BOTH, END_FREE
 from cellrt.cycle.controller import FormingController, Restored, toolpath_message
 from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
-from cellrt.mpc import MpcError
 from cellrt.plan import Plan
+from cellrt.planning import MpcError
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from test_mpc_systems import dense_qp, random_system, stable
 
 from cellrt.errors import BadInput
-from cellrt.mpc import (
+from cellrt.planning import (
     SOLVERS,
     CondensedMpc,
     MpcError,
@@ -19,11 +19,11 @@ from cellrt.mpc import (
     paper_weights,
     reduction_matrix,
 )
-from cellrt.mpc_sparse import SparseMpc
+from cellrt.planning.sparse import SparseMpc
 from cellrt.twin import chebyshev
 
 # The sparse oracle at settings that converged and polished on every random system tried (see
-# cellrt.mpc_sparse.SPARSE_OSQP): its answer should be exact, so any difference is the condensed form's.
+# cellrt.planning.sparse.SPARSE_OSQP): its answer should be exact, so any difference is the condensed form's.
 ORACLE = {"eps_abs": 1e-7, "eps_rel": 1e-7, "rho": 0.1, "adaptive_rho": False}
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from test_mpc_systems import random_system
 
-from cellrt.mpc import BOX, CHANGE, ENVELOPE, G2, H2, CondensedMpc, MpcInfeasible, MpcLimits
-from cellrt.mpc_sparse import SparseMpc
+from cellrt.planning import BOX, CHANGE, ENVELOPE, G2, H2, CondensedMpc, MpcInfeasible, MpcLimits
+from cellrt.planning.sparse import SparseMpc
 from cellrt.twin import chebyshev
 
 RNG = np.random.default_rng(0)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellrt.mpc import MpcLimits, MpcWeights, paper_weights
+from cellrt.planning import MpcLimits, MpcWeights, paper_weights
 from cellrt.twin import chebyshev
 
 

@@ -41,8 +41,8 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from cellrt.mpc import DEFAULT_SOLVER, SOLVERS, CondensedMpc, MpcLimits
-from cellrt.mpc_sparse import SparseMpc
+from cellrt.planning import DEFAULT_SOLVER, SOLVERS, CondensedMpc, MpcLimits
+from cellrt.planning.sparse import SparseMpc
 from cellrt.twin import chebyshev
 
 SEED = 20251113

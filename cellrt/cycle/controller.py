@@ -23,7 +23,7 @@ import numpy as np
 
 from cellrt import messages as m
 from cellrt.errors import BadInput
-from cellrt.mpc import CondensedMpc, MpcLimits, MpcResult, MpcWeights
+from cellrt.planning import CondensedMpc, MpcLimits, MpcResult, MpcWeights
 from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev
 from cellrt.twin.lift import Twin

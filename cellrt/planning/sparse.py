@@ -1,7 +1,7 @@
 """The paper's sparse MPC (states as variables): the test oracle and the benchmark's baseline.
 
 Variables x = [z_1; ...; z_N; u~_0; ...; u~_{N-1}], N (d_z + p) of them (1590 at paper size), as the
-paper solves it with OSQP. Same cost, limits and units as `cellrt.mpc` (see its docstring), written
+paper solves it with OSQP. Same cost, limits and units as the condensed form (cellrt/planning/__init__.py), written
 without any of the condensed form's tricks, so that agreement between the two tests them both:
 
     dynamics  z_1 - B u~_0 = A z_0,   z_{k+1} - A z_k - B u~_k = 0            (equality rows)
@@ -24,7 +24,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from cellrt.mpc import MpcResult, _matrix, _Problem, _solved, osqp_info
+from cellrt.planning.osqp_tools import _solved, osqp_info
+from cellrt.planning.problem import MpcResult, _matrix, _Problem
 
 # OSQP's defaults (adaptive rho), as the paper ran it, at the loosest tolerance whose polished answer
 # agrees with the condensed one to 1e-6 at paper size (cellrt.benchmarks.mpc reports max_abs_du).

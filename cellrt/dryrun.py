@@ -125,8 +125,9 @@ def dry_run(opts: DryRunOptions) -> int:
 
 def run_job(opts: DryRunOptions):
     """The whole dry run; returns (exit code, JobResult or None, log path, wall seconds)."""
+    from cellrt.launch import start_router
     from cellrt.runtime import Runtime
-    from fakes.cell import FakeCellConfig, start, start_router
+    from fakes.cell import FakeCellConfig, start
 
     t_start = time.monotonic()
     prep = prepare(opts)

@@ -22,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from cellrt.errors import CellrtError
+
 log = logging.getLogger("cellrt.launch")
 _groups: list[ProcessGroup] = []
 
@@ -132,3 +134,14 @@ class ProcessGroup:
 def _stop_all() -> None:
     for g in list(_groups):
         g.stop(grace_s=2.0)
+
+
+def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 10.0) -> None:
+    """Start the cell's bus router (`cellrt router`) in `group` and wait until it listens."""
+    group.start_cellrt("router", "router", "--bus", endpoint)
+    if wait_listening(*endpoint_address(endpoint), timeout_s, gone=lambda: bool(group.dead()), poll_s=0.05):
+        return
+    dead = group.dead()
+    if dead:
+        raise CellrtError(f"the bus router exited: {group.tail(dead[0])}")
+    raise CellrtError(f"the bus router did not listen on {endpoint} within {timeout_s:.0f} s")

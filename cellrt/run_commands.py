@@ -85,11 +85,10 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
         prepare,
         stop_cell,
     )
-    from cellrt.launch import ProcessGroup, free_endpoint
+    from cellrt.launch import ProcessGroup, free_endpoint, start_router
     from cellrt.recorder import default_log_path
     from cellrt.runtime import Runtime
     from drivers import cellfile
-    from fakes.cell import start_router
 
     t_start = time.monotonic()
     prep = prepare(DryRunOptions(plan=plan_path))

@@ -10,7 +10,7 @@ from typing import Any
 from cellrt import topics
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import CellrtError
-from cellrt.launch import ProcessGroup, endpoint_address, wait_listening
+from cellrt.launch import ProcessGroup, start_router
 
 NODES = ("plant", *topics.DRIVERS)
 
@@ -75,13 +75,3 @@ def up(endpoint: str, cell_id: str, plan_path: str | None, seed: int, speed: flo
             if dead:
                 raise CellrtError(f"{dead[0].name} exited: {group.tail(dead[0])}")
     return 0
-
-
-def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 10.0) -> None:
-    group.start_cellrt("router", "router", "--bus", endpoint)
-    if wait_listening(*endpoint_address(endpoint), timeout_s, gone=lambda: bool(group.dead()), poll_s=0.05):
-        return
-    dead = group.dead()
-    if dead:
-        raise CellrtError(f"the bus router exited: {group.tail(dead[0])}")
-    raise CellrtError(f"the bus router did not listen on {endpoint} within {timeout_s:.0f} s")

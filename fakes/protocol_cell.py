@@ -54,10 +54,11 @@ def free_loopback_host(exclude: set[str] | None = None, ports: tuple[int, ...] =
 def protocol_cell_file(ur_host: str, vicon_host: str, cell_id: str, feed_mm_s: float,
                        z_limits_mm: tuple[float, float] = (-60.0, 20.0), vicon_mode: str = "coupon", **arm: Any) -> str:
     """The cell file text for a protocol cell (the same schema as plans/cell.toml)."""
-    # servo_stale_s, watchdog_hz: the fake controller and the driver are Python processes on a shared
-    # machine, whose 2 ms stream often slips by a few ms and whose heartbeat can stall for 100 ms;
+    # connect_timeout_s, servo_stale_s, watchdog_hz: the fake controller and the driver are Python
+    # processes on a shared machine (ur_rtde's connect to a current PolyScope takes seconds there),
+    # whose 2 ms stream often slips by a few ms and whose heartbeat can stall for 100 ms;
     # a real controller's does not. The tests of staleness and of the watchdog set their own.
-    settings: dict[str, Any] = {"host": ur_host, "connect_timeout_s": 10.0, "call_timeout_s": 2.0,
+    settings: dict[str, Any] = {"host": ur_host, "connect_timeout_s": 20.0, "call_timeout_s": 2.0,
                                 "home_pose": HOME_POSE, "home_speed_m_s": 0.25, "stream_speed_mm_s": feed_mm_s,
                                 "z_min_mm": z_limits_mm[0], "z_max_mm": z_limits_mm[1], "servo_stale_s": 0.05,
                                 "watchdog_hz": 2.0}
@@ -80,6 +81,7 @@ free_output = 1
 reference_input = 0
 free_input = 1
 confirm_timeout_s = 2.0
+connect_timeout_s = 20.0
 
 [vicon]
 host = "{vicon_host}"

@@ -92,6 +92,9 @@ def run(report) -> dict[str, float]:  # noqa: ANN001 - the harness's progress ca
         faults: list[tuple[float, object]] = []
         connects = []
         arm = UrArm(None, cell, lambda f: faults.append((time.time(), f)))
+        # The servo-period figures time the command clock: a slip of this machine's fake stream must not
+        # end those passes. The stale bound is measured on its own (_stale_state), at the cell's default.
+        arm.cfg.servo_stale_s = 1.0
         try:
             connects.append(arm.connect_s)
             report(f"drivers: connected to the fake UR at {ur_host} in {arm.connect_s:.2f} s")

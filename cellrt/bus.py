@@ -252,6 +252,8 @@ class Bus:
         self._lock = threading.Lock()
         self._wake: int | None = None
         self.decode_errors = 0
+        self.oversize = 0  # samples refused for exceeding their topic's size limit
+        self._oversize_logged = 0.0
 
     # --- lifecycle ---------------------------------------------------------------
 
@@ -323,11 +325,21 @@ class Bus:
         """Every sample under `key`, undecoded (the recorder wants the bytes as they came)."""
 
         def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            size, limit = len(sample.payload), topics.max_bytes_for_key(k)
+            if size > limit:  # refused before it is copied or decoded: one huge sample cannot take our memory
+                self.oversize += 1
+                now = time.monotonic()
+                if now - self._oversize_logged > 1.0:
+                    self._oversize_logged = now
+                    log.error("refused a %d-byte sample on %s (limit %d bytes); %d refused so far", size, k, limit,
+                              self.oversize)
+                return
             att = sample.attachment
             try:
                 callback(
                     Received(
-                        key=str(sample.key_expr),
+                        key=k,
                         type_name=att.to_bytes().decode(errors="replace") if att is not None else "",
                         payload=sample.payload.to_bytes(),
                         recv_ns=time.time_ns(),
@@ -483,6 +495,16 @@ class Bus:
             time.sleep(0.05)
 
 
+    def wait_gone(self, nodes: set[str] | list[str], timeout_s: float) -> set[str]:
+        """Wait until none of `nodes` is alive; returns the ones still alive at the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = set(nodes) & self.alive_nodes(timeout_s=0.2)
+            if not left or time.monotonic() >= deadline:
+                return left
+            time.sleep(0.05)
+
+
 class LivenessWatch:
     """Tracks which nodes are alive and fires a callback when one that must stay alive vanishes."""
 
@@ -519,13 +541,17 @@ atexit.register(_close_all)
 
 @contextmanager
 def terminate_on_signals() -> Iterator[threading.Event]:
-    """Turn SIGTERM/SIGINT into a set Event so a node's main loop ends and closes its session."""
+    """Turn SIGTERM/SIGINT/SIGHUP, and the end of the launcher's lifeline (cellrt/lifeline.py: the
+    launcher asks us to stop, or died), into a set Event so a node's main loop ends and closes its session."""
+    from cellrt import lifeline
+
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    lifeline.watch(stop.set)
     try:
         yield stop
     finally:
@@ -536,6 +562,20 @@ def terminate_on_signals() -> Iterator[threading.Event]:
 def run_router(endpoint: str, stop: threading.Event, config: BusConfig | None = None) -> None:
     """The cell's hub: a zenoh router that forwards between the nodes, until `stop` is set."""
     cfg = config or BusConfig.router(endpoint)
-    with Bus(cfg, "router", "router"):
+    with Bus(cfg, "router", "router") as bus:
         log.info("bus router listening on %s", ", ".join(cfg.listen))
         stop.wait()
+        # Stopped while nodes are still on the bus (the launcher died and every child is stopping at
+        # once): they need the hub to finish (a driver's last states reach the recorder through it).
+        deadline = time.monotonic() + ROUTER_LINGER_S
+        while time.monotonic() < deadline:
+            try:
+                replies = list(bus.session.liveliness().get(f"{topics.ROOT}/*/alive/*", timeout=0.2))
+            except Exception:
+                break
+            if not any(r.ok is not None for r in replies):
+                break
+            time.sleep(0.05)
+
+
+ROUTER_LINGER_S = 1.8  # below the lifeline's backstop (cellrt/lifeline.py: ORPHAN_EXIT_S)

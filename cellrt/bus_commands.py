@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 
 def add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -40,25 +41,46 @@ def router_main(args: argparse.Namespace) -> int:
     return 0
 
 
+DRIVERS_GONE_S = 1.5  # below the lifeline's backstop (cellrt/lifeline.py: ORPHAN_EXIT_S)
+
+
 def record_main(args: argparse.Namespace) -> int:
     import logging
     import sys
     from pathlib import Path
 
     from cellrt.bus import Bus, terminate_on_signals
+    from cellrt.errors import BadInput
     from cellrt.recorder import Recorder, default_log_path
 
     out = Path(args.out) if args.out else default_log_path(args.cell_id)
     bus = Bus(bus_config(args), args.cell_id, "recorder")
     with terminate_on_signals() as stop:
-        bus.open()
-        rec = Recorder(bus, out, flush_period_s=args.flush_period).start()
+        try:
+            rec = Recorder(bus, out, flush_period_s=args.flush_period)
+        except FileExistsError:
+            raise BadInput(f"--out {out}", "a file of that name exists: a log is never written over") from None
+        except OSError as e:
+            raise BadInput(f"--out {out}", f"cannot create the log: {e.strerror or e}") from None
+        try:
+            bus.open()
+        except BaseException:
+            rec.sink.discard()  # nothing was recorded: leave no empty .part behind to block the name
+            raise
+        rec.start()
         logging.getLogger("cellrt.recorder").info("recording cell %s into %s", args.cell_id, rec.sink.part)
         sys.stderr.flush()
         try:
             while not stop.wait(0.2):
                 if not rec.healthy:
                     break
+            # Asked to stop, or the launcher died: the drivers may still be stopping their devices.
+            # Their last states belong in the log, so wait (briefly) until they have left the bus.
+            if rec.healthy:
+                from cellrt import topics
+
+                with contextlib.suppress(Exception):
+                    bus.wait_gone(set(topics.DRIVERS), DRIVERS_GONE_S)
         finally:
             path = rec.stop()
     if not rec.healthy and rec._error is not None:

@@ -17,11 +17,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from cellrt import lifeline, logtarget
 from cellrt import plan as planlib
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import BadInput, CellrtError
 from cellrt.launch import ProcessGroup, free_endpoint
-from cellrt.recorder import default_log_path
+from cellrt.recorder import default_log_path, job_identity
 from cellrt.topics import DRIVERS
 
 log = logging.getLogger("cellrt.dryrun")
@@ -102,6 +103,13 @@ def prepare(opts: DryRunOptions) -> Prepared:
     return Prepared(plan, twin, twin_hash, fake, seed, point)
 
 
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
 def _plan_keys(conflicts: tuple[str, ...]) -> str:
     """The plan keys behind the MPC's conflicting constraint groups (h2, z(0) = 0, has no key)."""
     from cellrt import planning as mpc
@@ -125,6 +133,11 @@ def dry_run(opts: DryRunOptions) -> int:
 
 def run_job(opts: DryRunOptions):
     """The whole dry run; returns (exit code, JobResult or None, log path, wall seconds)."""
+    with lifeline.interrupt_on_signals():  # SIGTERM/SIGHUP from a service manager: as Ctrl-C
+        return _run_job(opts)
+
+
+def _run_job(opts: DryRunOptions):
     from cellrt.launch import start_router
     from cellrt.runtime import Runtime
     from fakes.cell import FakeCellConfig, start
@@ -133,12 +146,14 @@ def run_job(opts: DryRunOptions):
     prep = prepare(opts)
     plan = prep.plan
     point = prep.resume
-    if opts.log:
-        log_path = Path(opts.log)
-    elif point is not None:
-        log_path = default_log_path(f"{plan.job.name}-resumed", str(point.log.parent))
-    else:
-        log_path = default_log_path(plan.job.name, opts.log_dir)
+    # One clock reading names the job and its log; a resumed job keeps its id, its log is a new file.
+    job_id, default_log = job_identity(plan.job.name, opts.log_dir)
+    if point is not None:
+        job_id = point.job.job_id
+        default_log = default_log_path(f"{plan.job.name}-resumed", str(point.log.parent))
+    log_path = Path(opts.log) if opts.log else default_log
+    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, _size(plan.twin_path)),
+                    "--log" if opts.log else "log")
     # The fake strip persists next to its log, like a real strip stays in the cell across a crash.
     strip = Path(point.options["strip_state"]) if point is not None and point.options.get("strip_state") else (
         log_path.with_name(log_path.name.removesuffix(".mcap") + ".strip.npz"))
@@ -158,16 +173,17 @@ def run_job(opts: DryRunOptions):
                 from fakes.protocol_cell import start as start_protocol
 
                 pcell = start_protocol(group, ProtocolCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                                                 work_dir=child_logs, state_file=strip))
+                                                                 work_dir=child_logs, state_file=strip, job_id=job_id))
                 cell_text = pcell.cell_file.read_text()
             else:
                 start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip))
+                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, job_id))
+            wait_recorder(group, recorder, endpoint, cell_id)
             say(f"{opts.devices} cell up on {endpoint}; recording to {log_path}")
             result = drive(
                 endpoint, cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
-                                    options=options, resume=point, confirm=_confirm(opts), cell_file=cell_text),
+                                    options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text),
                 f", seed {prep.seed}",
             )
         finally:
@@ -197,6 +213,18 @@ def drive(endpoint: str, cell_id: str, say, make_runtime, detail: str = ""):
     return result
 
 
+def wait_recorder(group: ProcessGroup, recorder, endpoint: str, cell_id: str, timeout_s: float = 30.0) -> None:  # noqa: ANN001
+    """The recorder on the bus (it holds its token only once it records) before the runtime publishes
+    anything: the job's metadata comes first and must not go past a recorder still starting."""
+    deadline = time.monotonic() + timeout_s
+    with Bus(BusConfig.client(endpoint), cell_id, "launcher") as bus:
+        while bus.wait_for({"recorder"}, 0.5):
+            if recorder.proc.poll() is not None:
+                raise CellrtError(f"the recorder exited ({recorder.proc.returncode}): {group.tail(recorder, 3)}")
+            if time.monotonic() > deadline:
+                raise CellrtError(f"the recorder did not come up within {timeout_s:.0f} s")
+
+
 def stop_cell(group: ProcessGroup) -> None:
     """Stop a job's processes in order: the drivers first (they stop their devices while the devices
     and the bus still answer), then the rest, then the recorder (it closes the log), the router last."""
@@ -209,9 +237,10 @@ def stop_cell(group: ProcessGroup) -> None:
 def check_recorder(recorder, log_path: Path, child_logs: Path) -> None:
     if recorder.proc.returncode not in (0, None):
         part = log_path.with_name(log_path.name + ".part")
-        kept = part if part.exists() else log_path
+        kept = part if part.exists() else log_path if log_path.exists() else None
         # Point the operator at what was saved: `cellrt audit` reads a cut-off log up to its last chunk.
-        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); the log so far is {kept}, "
+        saved = f"the log so far is {kept}" if kept is not None else "no log was written"
+        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); {saved}, "
                           f"the recorder's output is in {child_logs}")
 
 

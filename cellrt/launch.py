@@ -2,9 +2,15 @@
 
 Children run in their own process groups so a Ctrl-C in the terminal reaches
 the runtime first: it stops the arm and closes the log in order, then stops the
-children (SIGTERM, then SIGKILL after a grace period). Nothing is left behind,
-also when the runtime itself fails: `ProcessGroup` is a context manager and an
-atexit hook stops anything still running.
+children. Stopping a child is ordered and polite first: its lifeline (stdin, a
+pipe: cellrt/lifeline.py) is closed, which ends its main loop as SIGTERM would
+(a driver stops its device and disconnects, the recorder closes its log), and
+only a child that has not ended within its deadline gets SIGTERM, then SIGKILL.
+Signals go to the child process itself: what a child starts in a session of its
+own (the UR driver's ur_rtde process) is left to that child to stop. Nothing is
+left behind, also when the runtime itself fails: `ProcessGroup` is a context
+manager and an atexit hook stops anything still running; when the launcher dies
+(even SIGKILL) every lifeline ends and the children stop by themselves.
 """
 
 from __future__ import annotations
@@ -17,11 +23,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from cellrt import lifeline
 from cellrt.errors import CellrtError
 
 log = logging.getLogger("cellrt.launch")
@@ -77,13 +85,14 @@ class ProcessGroup:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             log_path = self.log_dir / f"{name}.log"
             out = open(log_path, "wb")  # noqa: SIM115 - handed to the child
+        main = threading.current_thread() is threading.main_thread()
         proc = subprocess.Popen(
             [sys.executable, *args],
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE,  # the lifeline: never written, closed to ask the child to stop
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+            env=dict(os.environ, PYTHONUNBUFFERED="1", **lifeline.child_env(main), **(env or {})),
         )
         if log_path is not None:
             out.close()  # type: ignore[union-attr]
@@ -103,23 +112,26 @@ class ProcessGroup:
         text = child.log_path.read_text(errors="replace").strip().splitlines()
         return " | ".join(text[-lines:])
 
-    def stop(self, names: list[str] | None = None, grace_s: float = 5.0) -> None:
-        """SIGTERM the chosen children (default all, newest first), SIGKILL what does not end in time."""
+    def stop(self, names: list[str] | None = None, grace_s: float = 5.0, term_s: float = 2.0) -> None:
+        """Stop the chosen children (default all, newest first): close their lifelines and wait up to
+        grace_s for them to end by themselves; only then SIGTERM what is left, and SIGKILL what has
+        not ended term_s later."""
         targets = [c for c in reversed(self.children) if names is None or c.name in names]
         for c in targets:
             if c.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
-                    os.killpg(c.proc.pid, signal.SIGCONT)  # a stopped (hung) child cannot act on SIGTERM
-                    os.killpg(c.proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
-        for c in targets:
-            try:
-                c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s: killing it", c.name, grace_s)
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(c.proc.pid, signal.SIGKILL)
-                c.proc.wait()
+                    os.kill(c.proc.pid, signal.SIGCONT)  # a stopped (hung) child cannot act on anything
+            _hang_up(c.proc)
+        left = _wait_all(targets, grace_s)
+        for c in left:
+            log.warning("%s did not stop in %.0f s: SIGTERM", c.name, grace_s)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(c.proc.pid, signal.SIGTERM)
+        for c in _wait_all(left, term_s):
+            log.warning("%s did not stop on SIGTERM: killing it", c.name)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(c.proc.pid, signal.SIGKILL)
+            c.proc.wait()
 
     def __enter__(self) -> ProcessGroup:
         return self
@@ -128,6 +140,24 @@ class ProcessGroup:
         self.stop()
         if self in _groups:
             _groups.remove(self)
+
+
+def _hang_up(proc: subprocess.Popen) -> None:
+    if proc.stdin is not None:
+        with contextlib.suppress(OSError):
+            proc.stdin.close()
+
+
+def _wait_all(children: list[Child], timeout_s: float) -> list[Child]:
+    """Wait for all of them until one deadline; the ones still running."""
+    deadline = time.monotonic() + timeout_s
+    left = []
+    for c in children:
+        try:
+            c.proc.wait(timeout=max(0.01, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            left.append(c)
+    return left
 
 
 @atexit.register

@@ -244,6 +244,13 @@ class RecorderStats(Message, kw_only=True):
     written: int
     dropped: int
     queue_depth: int = 0
+    # False once the writer has failed (disk full, I/O error, memory): nothing reaches the log any more.
+    writing: bool = True
+    # The newest runtime StateTransition (its stamp_ns) written and flushed to the file: the runtime
+    # moves nothing until the record up to its previous state is in the log.
+    written_through_ns: int = 0
+    oversize: int = 0  # samples refused at the edge for exceeding their topic's size limit
+    detail: str = ""
 
 
 class Operator(Message, kw_only=True):

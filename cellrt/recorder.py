@@ -5,28 +5,37 @@
   Foxglove and other MCAP tools read the log. Payloads are written exactly as they
   arrived (JSON), which keeps the write path cheap.
 - The file is `<name>.mcap.part` while open and is renamed to `<name>.mcap` on a
-  clean close, so a `.part` left behind always means "cut off".
+  clean close, so a `.part` left behind always means "cut off". Both are created
+  exclusively: a log is never written over, and two recorders never share a file.
 - Small zstd chunks, and the open chunk is closed at least every `flush_period_s`
   (0.5 s): a SIGKILL loses at most that much, because a reader that streams the
   file (NonSeekingReader) still reads every closed chunk.
-- The zenoh callback only appends to a bounded queue; a writer thread drains it.
-  Publishers are never blocked; a full queue drops the sample, counts it, logs it
-  loudly, and the counts are published (RecorderStats) and stored in the log.
+- The zenoh callback only appends to a queue bounded in samples and in bytes; a
+  writer thread drains it. Publishers are never blocked; a full queue drops the
+  sample, counts it, logs it loudly, and the counts are published (RecorderStats)
+  and stored in the log. A sample over its topic's size limit never gets this far
+  (cellrt.bus refuses it at the edge and counts it).
 - Job metadata (software version, plan, cell file, twin hash) and one record per
   completed cycle are also written as MCAP metadata records; the plan and cell
   file are attached.
 - The recorder holds its own liveliness token, so a job can refuse to move
-  without it.
+  without it, and the token means "writing": when the writer fails (disk full, an
+  I/O error, memory) the token is withdrawn and a Fault says why. After each of the
+  runtime's state transitions the file is flushed and RecorderStats says how far
+  the log goes (`written_through_ns`): the runtime checks that before every motion.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import os
 import queue
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +67,11 @@ class McapSink:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.part = part_path(self.path)
-        self._file = open(self.part, "wb")  # noqa: SIM115 - closed in close()
+        # One job, one log: never write over a log (finished or cut off). "x" creates exclusively, so two
+        # recorders given one name cannot share the file either.
+        if self.path.exists() or self.path.is_symlink():
+            raise FileExistsError(errno.EEXIST, "a log of that name exists", str(self.path))
+        self._file = open(self.part, "xb")  # noqa: SIM115 - closed in close()
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"cellrt {__version__}")
         self._schemas: dict[str, int] = {}
@@ -120,6 +133,18 @@ class McapSink:
         now = time.time_ns()
         self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
 
+    def abandon(self) -> None:
+        """Stop writing after a failure: close the file as it is, under its `.part` name."""
+        self.closed = True
+        with contextlib.suppress(OSError, ValueError):
+            self._file.close()
+
+    def discard(self) -> None:
+        """Close and remove a file that holds nothing yet."""
+        self.closed = True
+        self._file.close()
+        self.part.unlink(missing_ok=True)
+
     def close(self) -> Path:
         """Finish the file (summary, indexes) and give it its final name."""
         if self.closed:
@@ -129,8 +154,23 @@ class McapSink:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        os.replace(self.part, self.path)
+        _rename_exclusive(self.part, self.path)
         return self.path
+
+
+def _rename_exclusive(src: Path, dst: Path) -> None:
+    """Give the finished log its name without replacing a file of that name (a link fails if it exists)."""
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        raise FileExistsError(errno.EEXIST, f"a log appeared under this name while recording; this one stays {src}",
+                              str(dst)) from None
+    except OSError:  # a file system without hard links: check, then rename
+        if dst.exists():
+            raise FileExistsError(errno.EEXIST, f"a log appeared under this name; this one stays {src}", str(dst)) from None
+        os.rename(src, dst)
+        return
+    os.unlink(src)
 
 
 @dataclass
@@ -148,6 +188,7 @@ class Recorder:
         bus: Bus,
         path: str | Path,
         queue_max: int = 200_000,
+        queue_max_bytes: int = 256 * 1024 * 1024,
         chunk_size: int = 64 * 1024,
         flush_period_s: float = 0.5,
         stats_period_s: float = 1.0,
@@ -161,21 +202,49 @@ class Recorder:
         self._stats_key = topics.RECORDER_STATS.key(bus.cell_id)
         self._drop_logged = 0.0
         self._error: BaseException | None = None
+        self._queue_max_bytes = queue_max_bytes
+        self._queued_bytes = 0
+        self._bytes_lock = threading.Lock()
+        self._token: Any = None
+        self._written_through_ns = 0
+        self._runtime_transition = topics.RUNTIME_TRANSITION.key(bus.cell_id)
 
     def start(self) -> Recorder:
         self.sink.add_metadata(
             "recorder", {"software_version": __version__, "cell_id": self.bus.cell_id, "started_ns": str(time.time_ns())}
         )
+        self.sink.maybe_flush(force=True)  # a log directory that cannot take even this is found before the token
+        self._warm_up()
         self._thread.start()
         self.bus.subscribe_raw(topics.cell_root(self.bus.cell_id), self._on_sample)
-        self.bus.declare_alive()
+        self._token = self.bus.declare_alive()
         return self
+
+    def _warm_up(self) -> None:
+        """Load what the Foxglove view needs now (numpy, the geometry) rather than on the writer thread at a
+        job's first capture, where it held the log a second behind the job on a loaded machine."""
+        try:
+            from cellrt import export, geometry  # noqa: F401
+
+            self._fox_mapper = export.FoxgloveMapper()
+        except Exception as e:  # the view is optional; the data is not
+            log.warning("no Foxglove view: %s", e)
 
     def _on_sample(self, r: Received) -> None:
         self.counts.received += 1
+        size = len(r.payload)
+        with self._bytes_lock:
+            room = self._queued_bytes + size <= self._queue_max_bytes
+            if room:
+                self._queued_bytes += size
         try:
+            if not room:
+                raise queue.Full
             self._queue.put_nowait(r)
         except queue.Full:
+            if room:
+                with self._bytes_lock:
+                    self._queued_bytes -= size
             self.counts.dropped += 1
             now = time.monotonic()
             if now - self._drop_logged > 1.0:
@@ -232,19 +301,39 @@ class Recorder:
                 if r is None:
                     break
                 if r:
+                    with self._bytes_lock:
+                        self._queued_bytes -= len(r.payload)
                     self.sink.write(r.key, r.type_name or self._type_of(r.key), r.payload, r.recv_ns, _stamp(r))
                     self.counts.written += 1
                     if r.type_name in ("JobMetadata", "CycleRecord"):
                         self._handle_special(r)
                     self._foxglove_extras(r)
+                    if r.key == self._runtime_transition:
+                        # The job's record up to this transition is in the file (the OS has it): say so at once.
+                        self.sink.maybe_flush(force=True)
+                        self._written_through_ns = max(self._written_through_ns, _stamp(r))
+                        self._publish_stats()
                 else:
                     self.sink.maybe_flush()
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self._stats_period_s
                     self._publish_stats()
-        except BaseException as e:  # a full disk must not go unnoticed: stop being alive
+        except BaseException as e:  # a full disk must not go unnoticed: stop being alive, say why
             self._error = e
             log.exception("recorder writer failed")
+            self._writer_failed(e)
+
+    def _writer_failed(self, e: BaseException) -> None:
+        """Nothing reaches the log any more: withdraw the token (no job may move on it) and say why."""
+        why = f"the log writer failed ({type(e).__name__}: {e}); nothing is being recorded to {self.sink.part}"
+        with contextlib.suppress(Exception):  # the reason first, so the job's fault says it
+            self.bus.publish(topics.fault_key(self.bus.cell_id, topics.RECORDER),
+                             m.Fault(node=topics.RECORDER, cause="writer_failed", detail=why))
+        self._publish_stats(why)
+        token, self._token = self._token, None
+        if token is not None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
 
     # --- Foxglove extras (the mapping lives in cellrt.export; kept apart from the write path above) ---
 
@@ -268,6 +357,8 @@ class Recorder:
                         data=json.dumps(export.FOXGLOVE_SCHEMAS[fm.schema_name]).encode(),
                     )
                 self.sink.write(fm.topic, fm.schema_name, fm.data, r.recv_ns, _stamp(r))
+        except (OSError, MemoryError):  # the file itself failed: that is the writer failing
+            raise
         except Exception as e:  # a view of the data must never cost the data itself
             log.warning("foxglove extras for %s failed: %s", r.key, e)
 
@@ -275,31 +366,40 @@ class Recorder:
         cls = topics.type_for_key(key)
         return cls.__name__ if cls else "Unknown"
 
-    def _publish_stats(self) -> None:
+    def _publish_stats(self, failure: str = "") -> None:
         c = self.counts
         try:
             self.bus.publish(
                 self._stats_key,
-                m.RecorderStats(received=c.received, written=c.written, dropped=c.dropped, queue_depth=self._queue.qsize()),
+                m.RecorderStats(received=c.received, written=c.written, dropped=c.dropped, queue_depth=self._queue.qsize(),
+                                writing=self.healthy and not failure, written_through_ns=self._written_through_ns,
+                                oversize=self.bus.oversize, detail=failure),
             )
         except Exception as e:
             log.debug("could not publish recorder stats: %s", e)
 
     @property
     def healthy(self) -> bool:
-        return self._error is None and self._thread.is_alive()
+        return self._error is None and (self._thread.is_alive() or not self._thread.ident)
 
     def stop(self, timeout_s: float = 10.0) -> Path:
         """Stop listening, write what is queued, close the file under its final name."""
+        oversize = self.bus.oversize
         self.bus.close()  # no more samples arrive after this
         self._queue.put(None)
         self._thread.join(timeout=timeout_s)
         c = self.counts
-        self.sink.add_metadata(
-            "recorder_end", {"received": str(c.received), "written": str(c.written), "dropped": str(c.dropped)}
-        )
         if c.dropped:
             log.error("recorder dropped %d of %d samples", c.dropped, c.received)
+        if self._error is not None:
+            # The writer failed: finishing the file would fail the same way. Keep what is on disk (a cut-off
+            # `.part`, readable up to its last chunk) and say so; no traceback in close.
+            self.sink.abandon()
+            return self.sink.part
+        self.sink.add_metadata(
+            "recorder_end", {"received": str(c.received), "written": str(c.written), "dropped": str(c.dropped),
+                             "oversize": str(oversize)}
+        )
         return self.sink.close()
 
 
@@ -326,6 +426,18 @@ def _stamp(r: Received) -> int:
         return r.recv_ns
 
 
+def new_job_id(name: str, now: float | None = None) -> str:
+    """`<name>-<local time to the second>-<6 hex>`: unique even for jobs started in the same second."""
+    t = time.time() if now is None else now
+    return f"{name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(t))}-{uuid.uuid4().hex[:6]}"
+
+
+def job_identity(name: str, log_dir: str | Path = "logs") -> tuple[str, Path]:
+    """A new job's id and its default log, from one clock reading: the log is named after the job."""
+    job_id = new_job_id(name)
+    return job_id, Path(log_dir) / f"{job_id}.mcap"
+
+
 def default_log_path(name: str, log_dir: str | Path = "logs") -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(log_dir) / f"{name}-{stamp}.mcap"
+    """A log name of its own (a recorder started by hand, a resumed job): time and a random suffix."""
+    return Path(log_dir) / f"{new_job_id(name)}.mcap"

@@ -55,9 +55,10 @@ def _wait_for_drivers(group, endpoint: str, cell_id: str, timeout_s: float) -> N
         deadline = time.monotonic() + timeout_s
         while True:
             for child in group.dead():
-                if child.name in topics.DRIVERS:
+                if child.name in (*topics.DRIVERS, "recorder"):
                     raise CellrtError(f"preflight: {child.name}: {_reason(group, child)}")
-            missing = set(topics.DRIVERS) - bus.alive_nodes(timeout_s=0.3)
+            # The recorder too: the job's metadata, its first message, must not go past a recorder still starting.
+            missing = {*topics.DRIVERS, topics.RECORDER} - bus.alive_nodes(timeout_s=0.3)
             if not missing:
                 return
             if time.monotonic() > deadline:
@@ -76,9 +77,18 @@ def _reason(group, child) -> str:  # noqa: ANN001
 
 def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
         quiet: bool = False) -> int:
-    from cellrt import topics
+    from cellrt import lifeline
+
+    with lifeline.interrupt_on_signals():  # SIGTERM/SIGHUP from a service manager: as Ctrl-C
+        return _run(plan_path, cell_path, log, adapt, endpoint, quiet)
+
+
+def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
+         quiet: bool) -> int:
+    from cellrt import logtarget, topics
     from cellrt.dryrun import (
         DryRunOptions,
+        _size,
         _summary,
         check_recorder,
         drive,
@@ -86,7 +96,7 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
         stop_cell,
     )
     from cellrt.launch import ProcessGroup, free_endpoint, start_router
-    from cellrt.recorder import default_log_path
+    from cellrt.recorder import job_identity
     from cellrt.runtime import Runtime
     from drivers import cellfile
 
@@ -96,7 +106,9 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
     _check_cell(prep.plan, cell)
     plan = prep.plan
     cell_id = plan.job.cell_id
-    log_path = Path(log) if log else default_log_path(plan.job.name, "logs")
+    job_id, default_log = job_identity(plan.job.name, "logs")  # one clock reading: the log is named after the job
+    log_path = Path(log) if log else default_log
+    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, _size(plan.twin_path)), "--log" if log else "log")
     say = (lambda line: None) if quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
     child_logs = Path(tempfile.mkdtemp(prefix="cellrt-run-"))
     connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
@@ -117,7 +129,7 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
             say(f"devices connected; recording to {log_path}")
             result = drive(
                 endpoint, cell_id, say,
-                lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say,
+                lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say, job_id=job_id,
                                     cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)}),
             )
         finally:

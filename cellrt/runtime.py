@@ -32,6 +32,7 @@ from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
 from cellrt.plan import Plan
 from cellrt.planning import MpcError
+from cellrt.recorder_watch import RecorderWatch
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev
@@ -119,6 +120,8 @@ class Runtime(CycleModel):
         self.machine = build(self, plan.state_timeouts(), after_state_change="_on_state_change")
         self.last_solve_ms = 0.0
         self._watch: LivenessWatch | None = None
+        self._recorder: RecorderWatch | None = None
+        self._transition_ns = [0, 0]  # stamps of the transitions into the previous and the current state
         if resume is not None:
             self._restore(resume)
 
@@ -154,13 +157,12 @@ class Runtime(CycleModel):
         self.result.state_times_s[src] = self.result.state_times_s.get(src, 0.0) + elapsed
         self._entered = now
         self._prev_state = self.state
-        self.bus.publish(
-            topics.RUNTIME_TRANSITION,
-            m.StateTransition(
-                job_id=self.job_id, cycle=self.cycle, source=src, dest=self.state,
-                trigger=event.event.name, elapsed_ms=elapsed * 1e3,
-            ),
+        tr = m.StateTransition(
+            job_id=self.job_id, cycle=self.cycle, source=src, dest=self.state,
+            trigger=event.event.name, elapsed_ms=elapsed * 1e3,
         )
+        self._transition_ns = [self._transition_ns[1], tr.stamp_ns]
+        self.bus.publish(topics.RUNTIME_TRANSITION, tr)
         if self.state == "fault" and not self._fault_cause:
             cause = f"state {self.timed_out} timed out" if self.timed_out else "fault"
             self._raise_fault(cause, from_machine=True)
@@ -228,6 +230,7 @@ class Runtime(CycleModel):
         self.bus.subscribe(topics.OPERATOR_REQUEST, m.Operator, self._on_operator)
         self.bus.subscribe(f"cell/{self.bus.cell_id}/*/{topics.FAULT_NAME}", m.Fault, self._on_device_fault)
         self._watch = LivenessWatch(self.bus, on_lost=self._on_node_lost)
+        self._recorder = RecorderWatch(self.bus)
         self.bus.declare_alive()
         try:
             self._job()
@@ -350,12 +353,15 @@ class Runtime(CycleModel):
         is where the log says it is (or where the interrupted toolpath must have put it)."""
         self.progress(f"resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
         self.rehome()  # type: ignore[attr-defined]
+        self._before_motion()
         self.arm.home(timeout_s=self._device_timeout("home"))
         self._check()
         self.homed()  # type: ignore[attr-defined]
+        self._before_motion()
         self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
         self._check()
         self.regripped()  # type: ignore[attr-defined]
+        self._before_motion()
         self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
         self._check()
         self.released()  # type: ignore[attr-defined]
@@ -400,6 +406,8 @@ class Runtime(CycleModel):
         if missing:
             raise JobFault(f"preflight: not alive on the bus: {', '.join(sorted(missing))}")
         self._check()
+        # The log holds the job's metadata and its start (a full disk or a dead writer is found here).
+        self._log_written(self._transition_ns[1], "motion: preflight")
         problem = toolpath_problem(toolpath_message(np.zeros(m.N_CHEB), self.job_id, 0), self.plan.envelope.z_min_mm,
                                    self.plan.envelope.z_max_mm)
         if problem:
@@ -462,22 +470,36 @@ class Runtime(CycleModel):
         self._tp = toolpath_message(move.coeffs_mm, self.job_id, move.cycle)
         self._plan_ms = (time.perf_counter() - t0) * 1e3
 
+    def _log_written(self, through_ns: int, before: str) -> None:
+        """No motion without a working log (cellrt/recorder_watch.py)."""
+        if self._recorder is not None:
+            self._recorder.require(through_ns, before)
+        self._check()
+
+    def _before_motion(self) -> None:
+        self._log_written(self._transition_ns[0], f"{self.state} motion")
+
     def _motion(self) -> None:
         tp = self._tp
+        self._before_motion()
         self.arm.home(timeout_s=self._device_timeout("home"))
         self._check()
         self.homed()  # type: ignore[attr-defined]
+        self._before_motion()
         self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
         self._check()
         self.gripped()  # type: ignore[attr-defined]
         self.bus.publish(topics.ARM_TOOLPATH, tp)
         limit = self.plan.motion.force_limit_n
+        self._before_motion()
         self.arm.run_toolpath(tp, self._device_timeout("stream"), limit, "forward")
         self._check()
         self.streamed()  # type: ignore[attr-defined]
+        self._before_motion()
         self.arm.run_toolpath(tp, self._device_timeout("return"), limit, "return")
         self._check()
         self.returned()  # type: ignore[attr-defined]
+        self._before_motion()
         self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
         self._check()
         self.released()  # type: ignore[attr-defined]

@@ -26,12 +26,20 @@ OPERATOR = "operator"
 DRIVERS = (ARM, VICON, GRIPPER)
 
 
+# The largest sample a receiver accepts, by default and per topic: a sample over it is refused at
+# the edge (cellrt.bus, before it is copied or decoded) and counted, so one huge message cannot
+# take a node's memory. Our biggest messages (a job's metadata with its plan and cell file, a
+# snapshot with every marker) are tens of kB.
+MAX_BYTES = 1024 * 1024
+
+
 @dataclass(frozen=True)
 class Topic:
     node: str
     name: str
     type: type[m.Message]
     doc: str
+    max_bytes: int = MAX_BYTES
 
     def key(self, cell_id: str) -> str:
         return f"{ROOT}/{check_cell_id(cell_id)}/{self.node}/{self.name}"
@@ -49,7 +57,7 @@ RUNTIME_RLS = Topic(RUNTIME, "rls", m.RlsUpdate, "RLS corrections of B")
 RUNTIME_PLAN = Topic(RUNTIME, "plan", m.PlanResult, "MPC results")
 RUNTIME_SNAPSHOT = Topic(RUNTIME, "measured", m.Snapshot, "the measurement the runtime used")
 RUNTIME_CYCLE = Topic(RUNTIME, "cycle", m.CycleRecord, "one record per completed cycle")
-RUNTIME_JOB = Topic(RUNTIME, "job", m.JobMetadata, "what the job runs with")
+RUNTIME_JOB = Topic(RUNTIME, "job", m.JobMetadata, "what the job runs with", max_bytes=8 * MAX_BYTES)
 RUNTIME_JOB_END = Topic(RUNTIME, "job_end", m.JobEnd, "how the job ended")
 RUNTIME_COMMAND = Topic(RUNTIME, "command", m.Command, "every command the runtime sent")
 RUNTIME_REPLY = Topic(RUNTIME, "reply", m.Reply, "every reply the runtime got")
@@ -101,6 +109,16 @@ def alive_root(cell_id: str) -> str:
 
 def node_of_alive_key(key: str) -> str:
     return key.rsplit("/", 1)[-1]
+
+
+def max_bytes_for_key(key: str) -> int:
+    """The size limit of samples on `key` (MAX_BYTES for keys not in the table)."""
+    parts = key.split("/")
+    if len(parts) == 4 and parts[0] == ROOT:
+        for t in TOPICS:
+            if t.node == parts[2] and t.name == parts[3]:
+                return t.max_bytes
+    return MAX_BYTES
 
 
 def type_for_key(key: str) -> type[m.Message] | None:

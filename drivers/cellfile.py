@@ -76,6 +76,9 @@ class ArmSection(_S, kw_only=True):
     # ur_rtde's RTDE watchdog: the controller stops the program when the driver's heartbeat (every
     # command, or kickWatchdog) is slower than this, so a dead or hung driver cannot leave it moving.
     watchdog_hz: Annotated[float, Meta(ge=2, le=250)] = 10.0
+    # A stop (servoStop/stopL) that ur_rtde has not confirmed within this is sent again through the
+    # dashboard (its own connection), before anything is killed.
+    stop_deadline_s: Annotated[float, Meta(ge=0.01, le=1.0)] = 0.2
     home_pose: Pose6
     home_speed_m_s: Annotated[float, Meta(gt=0, le=0.5)] = 0.05
     home_acceleration_m_s2: Annotated[float, Meta(gt=0, le=2.0)] = 0.3

@@ -216,6 +216,7 @@ class DriverNode:
         finally:
             try:
                 self.backend.stop()
+                self._publish_state()  # the log's last word on the device: stopped
             finally:
                 self.backend.close()
 

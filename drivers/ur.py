@@ -35,6 +35,14 @@ mode, safety mode, protective/emergency stops, the control script and the state 
 every few ms by `Monitor`, which publishes a cellrt.messages.Fault on cell/<id>/arm/fault (the
 runtime faults the job on it) and stops the arm. If the child cannot stop the arm in time, the
 driver sends the dashboard's `stop` on port 29999 itself (plain sockets, with timeouts).
+
+Stop path: a stop (fault, abort, end, the node's SIGTERM or lifeline) first makes the child's motion
+loop end at its next cycle, which sends servoStop/stopL; a stop that ur_rtde has not confirmed within
+the cell file's `stop_deadline_s`, and any stop while the RTDE link itself is the fault (a frozen or
+hung state stream, a lost connection), goes to the dashboard at once. Only after that may the child
+be killed. The child runs in a session of its own, so a launcher that signals the driver's process
+group never kills ur_rtde before the driver has stopped the arm and disconnected (stopScript); it
+ends itself when the driver is gone.
 """
 
 from __future__ import annotations
@@ -96,6 +104,12 @@ class _Shared:
 def _worker_main(conn: Connection, shared: _Shared, host: str, frequency: float, control: bool, io: bool,
                  watchdog_hz: float = 0.0) -> None:
     """The child: owns the ur_rtde interfaces, answers one call at a time, publishes state."""
+    import os
+
+    # Out of the driver's process group: a signal to that group (a launcher, a terminal) reaches the
+    # driver, which stops the arm through us and then closes us; we end when the driver is gone.
+    with contextlib.suppress(OSError):
+        os.setsid()
     try:
         session = _RtdeSession(shared, host, frequency, control, io, watchdog_hz)
     except BaseException as e:  # ImportError, RuntimeError('Could not connect ...'), logic_error ...
@@ -429,9 +443,12 @@ class _RtdeSession:
 class RtdeWorker:
     """The driver's handle on one child: start with a deadline, call with deadlines, kill."""
 
-    def __init__(self, host: str, frequency: float, control: bool, io: bool, watchdog_hz: float = 0.0) -> None:
+    def __init__(self, host: str, frequency: float, control: bool, io: bool, watchdog_hz: float = 0.0,
+                 emergency_stop: Callable[[], None] | None = None) -> None:
         self.host, self.frequency, self.control, self.io = host, frequency, control, io
         self.watchdog_hz = watchdog_hz
+        # Called before the child is killed while it may be moving the arm (the dashboard's stop).
+        self.emergency_stop = emergency_stop
         ctx = mp.get_context("spawn")  # never fork a process that has zenoh threads
         self.shared = _Shared(ctx.Array("d", S_LEN, lock=False), ctx.Value("q", 0, lock=False))
         self._ctx = ctx
@@ -462,7 +479,7 @@ class RtdeWorker:
             raise WorkerError(_explain_connect(self.host, str(result)))
         return time.monotonic() - t0
 
-    def _wait(self, op: str, timeout_s: float) -> tuple[str, Any]:
+    def _wait(self, op: str, timeout_s: float, kill_on_timeout: bool = True) -> tuple[str, Any]:
         conn, proc = self._conn, self._proc  # kill() from another thread may clear them meanwhile
         if conn is None:
             return "error", f"the ur_rtde process is gone ({op})"
@@ -472,11 +489,14 @@ class RtdeWorker:
         except (EOFError, OSError):
             code = proc.exitcode if proc is not None else None
             return "error", f"the ur_rtde process ended during {op} (exit {code})"
-        self.kill()
+        if not kill_on_timeout:
+            raise WorkerError(f"no answer from the UR at {self.host} to {op} within {timeout_s:.2f} s")
+        self.kill(stop_first=op != "connect")
         raise WorkerError(f"no answer from the UR at {self.host} to {op} within {timeout_s:.1f} s "
                           "(controller hung or unreachable): ur_rtde process killed")
 
-    def call(self, op: str, deadline_s: float, lock_timeout_s: float = 1.0, **kw: Any) -> dict[str, Any]:
+    def call(self, op: str, deadline_s: float, lock_timeout_s: float = 1.0, kill_on_timeout: bool = True,
+             **kw: Any) -> dict[str, Any]:
         if not self.alive or self._conn is None:
             raise WorkerError(f"not connected to the UR at {self.host}")
         if not self._lock.acquire(timeout=lock_timeout_s):
@@ -485,7 +505,7 @@ class RtdeWorker:
             self.busy = op
             try:
                 self._conn.send((op, kw))
-                status, result = self._wait(op, deadline_s)
+                status, result = self._wait(op, deadline_s, kill_on_timeout)
             except (BrokenPipeError, OSError) as e:
                 raise WorkerError(f"the ur_rtde process is gone: {e}") from None
             finally:
@@ -522,10 +542,13 @@ class RtdeWorker:
                 self.call("close", timeout_s)
         self.kill()
 
-    def kill(self) -> None:
+    def kill(self, stop_first: bool = False) -> None:
+        """End the child. With `stop_first` (it may be moving the arm) the emergency stop goes out first."""
         proc, self._proc = self._proc, None
         if proc is not None:
             if proc.is_alive():
+                if stop_first and self.emergency_stop is not None:
+                    self.emergency_stop()
                 proc.kill()
             proc.join(timeout=2.0)
         if self._conn is not None:
@@ -592,7 +615,10 @@ class Monitor:
         self._thread.start()
 
     def close(self) -> None:
+        """Stop watching; when this returns no check is under way (a closing driver reports no fault)."""
         self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
 
     def check(self) -> str:
         """The current problem with the arm, or ''."""
@@ -648,6 +674,10 @@ class Monitor:
             self.problem = problem
 
 
+# Faults of the RTDE link itself: a stop sent over it may never arrive.
+_LINK_BROKEN = ("frozen", "hung", "connection")
+
+
 def _cause(problem: str) -> str:
     for key in ("protective stop", "emergency stop", "safeguard stop", "frozen", "connection", "hung", "robot mode",
                 "control script"):
@@ -668,6 +698,8 @@ class UrArm:
         self.last_stream: dict[str, Any] = {}
         self.stop_count = 0
         self._connect_lock = threading.Lock()
+        self._dashboard_lock = threading.Lock()
+        self._dashboard_at = -1.0
         self.monitor = Monitor(lambda: self.worker, self.cfg.stale_state_s, self._fault, self._on_fault)
         self.monitor.start()
         if connect:
@@ -683,7 +715,8 @@ class UrArm:
             old, self.worker = self.worker, None
             if old is not None:
                 old.kill()
-            w = RtdeWorker(self.cfg.host, self.cfg.frequency_hz, control=True, io=False, watchdog_hz=self.cfg.watchdog_hz)
+            w = RtdeWorker(self.cfg.host, self.cfg.frequency_hz, control=True, io=False, watchdog_hz=self.cfg.watchdog_hz,
+                           emergency_stop=lambda: self._dashboard_stop("the ur_rtde process is being killed"))
             try:
                 self.connect_s = w.start(self.cfg.connect_timeout_s)
             except WorkerError as e:
@@ -720,7 +753,7 @@ class UrArm:
             log.error("could not publish the fault: %s", e)
 
     def _on_fault(self, problem: str) -> None:
-        threading.Thread(target=self.stop, name="fault-stop", daemon=True).start()
+        threading.Thread(target=self.stop, args=(problem,), name="fault-stop", daemon=True).start()
 
     # actions ------------------------------------------------------------------------------------------
 
@@ -814,45 +847,54 @@ class UrArm:
         try:
             return w.call(op, deadline_s, **kw)
         except WorkerError as e:
-            # A call past its deadline has killed the child; make sure the arm is stopped anyway.
-            if not w.alive:
-                why = dashboard_stop(self.cfg.host)
-                if why:
-                    log.error("backup stop through the dashboard failed: %s", why)
+            # A call past its deadline has killed the child, after the dashboard's stop (emergency_stop).
             raise ActionError(str(e)) from None
 
     # the node's hooks -----------------------------------------------------------------------------------
 
-    def stop(self) -> None:
-        """Stop now, from any thread: the motion loop stops at its next cycle; an idle child gets a stopL."""
+    def stop(self, reason: str = "") -> None:
+        """Stop now, from any thread, before anything is torn down: the motion loop stops at its next cycle
+        (servoStop, stopL); an idle child gets a stopL. What ur_rtde does not confirm within the cell's
+        stop_deadline_s, and every stop while the RTDE link is the fault, goes to the dashboard too."""
         self.stop_count += 1
         w = self.worker
         if w is None:
             return
         w.request_stop()
+        deadline_s = self.cfg.stop_deadline_s
+        problem = reason or self.monitor.problem
         if not w.alive:
+            self._dashboard_stop("the ur_rtde process is gone")
             return
+        if _cause(problem) in _LINK_BROKEN:
+            # The RTDE link is what failed: its stop may never arrive. The dashboard is another connection.
+            self._dashboard_stop(problem)
         if not w.busy:
             try:
-                w.call("stop", 1.0, deceleration=self.cfg.stop_deceleration_m_s2)
+                w.call("stop", deadline_s, lock_timeout_s=deadline_s, kill_on_timeout=False,
+                       deceleration=self.cfg.stop_deceleration_m_s2)
                 return
             except WorkerError as e:
-                log.error("stopL failed: %s", e)
+                log.error("stopL not confirmed: %s", e)
         else:
-            # The busy loop checks the stop every cycle and publishes state as it goes: if it still runs
-            # after 0.5 s and has published nothing for a while, the child is hung.
-            deadline = time.monotonic() + 0.5
-            while w.busy and time.monotonic() < deadline:
+            # The busy loop checks the stop every cycle; it returns once servoStop/stopL are confirmed.
+            t_end = time.monotonic() + deadline_s
+            while w.busy and time.monotonic() < t_end:
                 time.sleep(0.002)
-            snap = w.snapshot()
-            fresh = snap is not None and time.time() - snap[S_WALL] < self.cfg.stale_state_s
-            if not w.busy or fresh:
+            if not w.busy:
                 return
-            log.error("the ur_rtde process did not stop in 0.5 s and publishes nothing: killing it")
-            w.kill()
-        why = dashboard_stop(self.cfg.host)
-        if why:
-            log.error("backup stop through the dashboard failed: %s", why)
+            log.error("the motion did not confirm its stop within %.2f s", deadline_s)
+        self._dashboard_stop("ur_rtde did not confirm the stop")
+
+    def _dashboard_stop(self, why: str) -> None:
+        with self._dashboard_lock:  # two stops at once (the monitor's, the runtime's) send one
+            if time.monotonic() - self._dashboard_at < 0.05:
+                return
+            log.error("stop through the dashboard (%s)", why)
+            failed = dashboard_stop(self.cfg.host, timeout_s=0.5)
+            self._dashboard_at = time.monotonic()
+        if failed:
+            log.error("the stop through the dashboard failed: %s", failed)
 
     def state(self) -> m.RobotState | None:
         w = self.worker

@@ -25,6 +25,7 @@ class FakeCellConfig:
     speed: float = 0.0
     z_limits_mm: tuple[float, float] = (-60.0, 20.0)
     state_file: Path | None = None  # the world persists the strip here (resume)
+    job_id: str = ""  # the job the strip belongs to
 
 
 def start(group: ProcessGroup, cfg: FakeCellConfig, timeout_s: float = 20.0) -> list[str]:
@@ -33,7 +34,7 @@ def start(group: ProcessGroup, cfg: FakeCellConfig, timeout_s: float = 20.0) -> 
     group.start(
         "plant",
         ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed", str(cfg.seed),
-         "--coupon", str(cfg.coupon), *(["--state-file", str(cfg.state_file)] if cfg.state_file else [])],
+         "--coupon", str(cfg.coupon), *(["--state-file", str(cfg.state_file), "--job", cfg.job_id] if cfg.state_file else [])],
     )
     zlim = ["--z-min", str(cfg.z_limits_mm[0]), "--z-max", str(cfg.z_limits_mm[1])]
     group.start("arm", ["-m", "fakes.run", "arm", *common, *zlim])

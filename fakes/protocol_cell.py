@@ -153,7 +153,7 @@ def start_fakes(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float =
     common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id]
     group.start("plant", ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed",
                           str(cfg.seed), "--coupon", str(cfg.coupon),
-                          *(["--state-file", str(cfg.state_file)] if cfg.state_file else [])])
+                          *(["--state-file", str(cfg.state_file), "--job", cfg.job_id] if cfg.state_file else [])])
     group.start("ur-controller", ["-m", "fakes.ur_controller", "--host", ur_host, *common,
                                   "--frame", json.dumps(FRAME), "--pins", PINS])
     group.start("vicon-server", ["-m", "fakes.vicon_server", "--host", vicon_host, *common, "--mode", cfg.vicon_mode,

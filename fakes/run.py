@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--z-min", type=float, default=-60.0)
     p.add_argument("--z-max", type=float, default=20.0)
     p.add_argument("--state-file", help="world: persist the strip here after every cycle, and resume from it")
+    p.add_argument("--job", default="", help="world: the job the strip belongs to (a state file of another job is not used)")
     a = p.parse_args(argv)
     setup_logging()
     node = "plant" if a.node == "world" else a.node
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         params = PlantParams.from_dict(json.loads(a.params), "[fake]")
         with terminate_on_signals() as stop, bus:
             state = Path(a.state_file) if a.state_file else None
-            serve(bus, World(params, a.seed, a.coupon, state), stop)
+            serve(bus, World(params, a.seed, a.coupon, state, a.job), stop)
         return 0
     with terminate_on_signals() as stop, bus:
         fake_node(a.node, bus, a.speed, (a.z_min, a.z_max)).serve_forever(stop)

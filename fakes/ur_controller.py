@@ -268,6 +268,7 @@ class Controller:
         self.gripper_stuck = False
         # statistics
         self.stops = 0  # stop commands received (stopL/J, servoStop, speedStop, dashboard stop, script stopl)
+        self.stop_log: deque[tuple[float, str]] = deque(maxlen=64)  # (wall time, how) of each stop received
         self.servo_arrivals: deque[float] = deque(maxlen=20000)
         self.ticks = 0
         self.overruns = 0
@@ -534,7 +535,7 @@ class Controller:
             else:
                 self.pending_done = True
         elif cmd in (15, 16, 33, 34):  # speedStop, servoStop, stopL, stopJ
-            self.stops += 1
+            self._count_stop("rtde")
             if self.state_frozen_at is not None and self.first_stop_after_freeze is None:
                 self.first_stop_after_freeze = time.time()
             self._halt()
@@ -553,6 +554,10 @@ class Controller:
             self.runtime_state = STOPPED
         else:
             self.out_int[0] = 2  # anything else: accepted, nothing to emulate
+
+    def _count_stop(self, how: str) -> None:
+        self.stops += 1
+        self.stop_log.append((time.time(), how))
 
     def _halt(self) -> None:
         self.mode = "idle"
@@ -728,7 +733,7 @@ class Controller:
                     for line in lines.splitlines():
                         if re.match(r"\s*(stopl|stopj|halt)\b", line):
                             with self.lock:
-                                self.stops += 1
+                                self._count_stop("script")
                                 self._halt()
 
     def _dashboard_client(self, sock: socket.socket, peer: Any) -> None:
@@ -758,7 +763,7 @@ class Controller:
             if cmd == "programstate":
                 return "PLAYING rtde_control" if self.runtime_state == PLAYING else "STOPPED <unnamed>"
             if cmd == "stop":
-                self.stops += 1
+                self._count_stop("dashboard")
                 self._halt()
                 self.runtime_state = STOPPED
                 return "Stopped"
@@ -835,6 +840,7 @@ class Controller:
                     "overruns": self.overruns, "cycles_formed": self.cycles_formed, "pstop_at": self.pstop_at, "stops": self.stops,
                     "watchdog_s": self.watchdog_s, "watchdog_trips": self.watchdog_trips,
                     "remote_control": self.remote_control, "version": ".".join(map(str, self.version)),
+                    "stop_log": list(self.stop_log),
                 })
         elif word == "commands":  # JSON list of the command register's last values (changes only)
             return json.dumps(list(self.commands))

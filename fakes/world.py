@@ -34,20 +34,35 @@ PINCH_FORCE_N = 150.0
 BEND_STIFFNESS_N_PER_MM = 0.8
 
 
+OWNER_KEY = "job_id"  # the job whose strip a state file holds
+
+
 class World:
     """The strip. With a `state_file` it persists like a real strip does: a world that is
-    restarted (after a crash of the job, for `cellrt resume`) picks up the strip where it was."""
+    restarted (after a crash of the job, for `cellrt resume`) picks up the strip where it was.
 
-    def __init__(self, params: PlantParams, seed: int, coupon: int = 0, state_file: Path | None = None) -> None:
+    The strip's state belongs to its job (`job_id`, stored with it): a resume of that job continues
+    it; any other job starts from a fresh coupon, whatever a file of that name holds. (A campaign
+    that forms several parts in one job swaps coupons with `new_coupon`, which persists too.)"""
+
+    def __init__(self, params: PlantParams, seed: int, coupon: int = 0, state_file: Path | None = None,
+                 job_id: str = "") -> None:
         self.params = params
         self.seed = seed
         self.state_file = state_file
+        self.job_id = job_id
         self._lock = threading.Lock()
         self._new(coupon)
         if state_file is not None and state_file.exists():
             with np.load(state_file, allow_pickle=False) as d:
-                self.plant.load_state(dict(d))
-            log.info("strip restored from %s at cycle %d", state_file, self.plant.cycle)
+                state = dict(d)
+            owner = str(state.pop(OWNER_KEY, ""))
+            if owner and owner == job_id:
+                self.plant.load_state(state)
+                log.info("strip of job %s restored from %s at cycle %d", job_id, state_file, self.plant.cycle)
+            else:
+                log.warning("%s holds the strip of job %s, not of job %s: a fresh coupon", state_file,
+                            owner or "(unknown)", job_id or "(unknown)")
 
     def _new(self, coupon: int) -> None:
         self.coupon = coupon
@@ -69,7 +84,7 @@ class World:
         if self.state_file is None:
             return
         tmp = self.state_file.with_name(self.state_file.name + ".tmp.npz")
-        np.savez(tmp, **self.plant.state())
+        np.savez(tmp, **self.plant.state(), **{OWNER_KEY: np.array(self.job_id)})
         tmp.replace(self.state_file)
 
     def handle(self, cmd: m.Command) -> m.Reply:

@@ -140,3 +140,61 @@ def test_not_an_mcap_is_bad_input(tmp_path):
     f.write_text("hello")
     with pytest.raises(BadInput, match="not an MCAP file"):
         read(f)
+
+
+@pytest.mark.timeout(120)
+def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(router, tmp_path):
+    import psutil
+    import zenoh
+
+    from cellrt.bus import Bus, BusConfig
+
+    out = tmp_path / "big.mcap"
+    rec = start_recorder(router, out)
+    proc = psutil.Process(rec.pid)
+    rss0 = proc.memory_info().rss
+    peak = rss0
+    big = b"x" * (100 * 1024 * 1024)
+    with Bus(BusConfig.client(router), CELL, "bigpeer") as bus:
+        time.sleep(0.3)
+        for _ in range(5):
+            bus.session.put(f"cell/{CELL}/test/huge", big, attachment=b"Heartbeat",
+                            congestion_control=zenoh.CongestionControl.BLOCK)
+            peak = max(peak, proc.memory_info().rss)
+        bus.publish(f"cell/{CELL}/test/after", m.Heartbeat(node="x", seq=1))  # small ones still get through
+        for _ in range(25):
+            peak = max(peak, proc.memory_info().rss)
+            time.sleep(0.2)
+    assert procs.stop(rec) == 0
+    msgs, st = read(out)
+    assert st.complete
+    assert not [x for x in msgs if x.topic.endswith("/test/huge")]
+    assert [x for x in msgs if x.topic.endswith("/test/after")]
+    end = dict(st.metadata)["recorder_end"]
+    assert end["oversize"] == "5", end
+    # Five 100 MB samples took a recorder to gigabytes when they were queued; refused, at most one is in
+    # flight in zenoh's reassembly at a time.
+    assert peak - rss0 < 400 * 1024 * 1024, (rss0, peak)
+
+
+def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
+    from types import SimpleNamespace
+
+    from cellrt.bus import Received
+    from cellrt.recorder import Recorder
+
+    class NoSink:
+        def __init__(self, *a, **k):
+            pass
+
+    import cellrt.recorder as recorder_mod
+
+    real = recorder_mod.McapSink
+    recorder_mod.McapSink = NoSink  # the queue alone: no file, no writer thread
+    try:
+        rec = Recorder(SimpleNamespace(cell_id=CELL), "unused.mcap", queue_max=1000, queue_max_bytes=10_000)
+    finally:
+        recorder_mod.McapSink = real
+    for i in range(20):
+        rec._on_sample(Received(key=f"cell/{CELL}/test/x", type_name="Heartbeat", payload=b"y" * 1000, recv_ns=i))
+    assert rec._queue.qsize() == 10 and rec.counts.dropped == 10 and rec.counts.received == 20

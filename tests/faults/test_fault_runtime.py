@@ -1,8 +1,8 @@
 """The runtime itself (the `cellrt dry-run` parent process) SIGKILLed, or hung, mid-job.
 
-Killed: its children (router, recorder, fake cell) run in their own sessions and outlive it; the
-harness collected them (psutil) before the kill and stops them afterwards in the dry run's
-order: cell, then the recorder (which closes the log), then the router. Expected: the log is
+Killed: its children (router, recorder, fake cell) see their lifelines end (cellrt/lifeline.py) and
+stop by themselves: the drivers stop their devices and leave, the recorder waits for them and
+closes the log, the router goes last. Expected: the log is
 readable and, because the recorder survived, complete; it holds the CycleRecords of the
 finished cycles and no JobEnd (the job never ended; `cellrt resume` starts from here), and
 nothing the runtime published before it died is missing from it. A pass the runtime had started
@@ -22,8 +22,6 @@ from faultcheck import HANG_BUDGET_MS
 
 from cellrt.benchmarks.faults import FaultCase, fault_plan, newest_runtime_ns, run_fault_job
 from fakes.backends import HOME_POSE
-
-ARM_STOP_BUDGET_NS = 200_000_000  # a kill is seen in ms; the arm's state is published every 20 ms
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +51,9 @@ def test_runtime_killed(plan, tmp_path, state, cycle, records):
     if state == "stream":
         # Nobody is left to command the arm: its driver stops the pass itself when the runtime's
         # token vanishes (at --speed 20 a pass takes 0.6 s; killed 10 ms in, it must not reach y = 120 mm).
-        after = [r for r in out.log["RobotState"] if r["stamp_ns"] >= out.signal_ns + ARM_STOP_BUDGET_NS]
-        assert after and not any(r["program_running"] for r in after), after[:3]
+        # Orphaned, the driver stops the arm and leaves (its lifeline ended): its last state says stopped.
+        after = [r for r in out.log["RobotState"] if r["stamp_ns"] >= out.signal_ns]
+        assert after and not after[-1]["program_running"], after[-3:]
         y_mm = [(r["tcp_pose"][1] - HOME_POSE[1]) * 1e3 for r in out.log["RobotState"]
                 if r["stamp_ns"] >= out.signal_ns]
         assert max(y_mm) < 60.0, max(y_mm)

@@ -34,7 +34,7 @@ import msgspec
 
 from cellrt import messages as m
 from cellrt.errors import BadInput
-from cellrt.logread import MCAP_MAGIC, LogState, iter_log
+from cellrt.logread import MCAP_MAGIC, LogState, iter_log, open_regular
 from cellrt.machine import CYCLE_STATES, TERMINAL, check_sequence
 
 # Decoded by type name; a Snapshot or Toolpath only on the runtime's own topic (the driver's
@@ -102,9 +102,9 @@ class JobLog:
 def _is_magic_prefix(path: Path) -> bool:
     """A file cut off before its magic bytes were all written (a recorder killed at start-up)."""
     try:
-        with open(path, "rb") as f:
+        with open_regular(path) as f:
             head = f.read(len(MCAP_MAGIC))
-    except OSError:
+    except (OSError, BadInput):
         return False
     return len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head) and (bool(head) or path.name.endswith(".part"))
 

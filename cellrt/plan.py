@@ -25,7 +25,15 @@ from cellrt.errors import BadInput
 from cellrt.machine import DEFAULT_TIMEOUTS_S
 from cellrt.messages import N_TOOLPATH, N_TRACKERS
 
+MAX_MM = 200.0  # beyond reach of a 304.8 mm strip in the wheel
+MAX_TIMEOUT_S = 3600.0  # no state of a forming cycle lasts an hour
+
 PosFloat = Annotated[float, Meta(gt=0)]
+# Every number of a plan has a physical range, checked at load (exit 2 naming the key), so that no later
+# arithmetic (a timer, a solver, the envelope) meets a value it cannot handle: 1e308 is not a distance.
+Mm = Annotated[float, Meta(ge=-MAX_MM, le=MAX_MM)]  # a position or size on the 304.8 mm strip
+PosMm = Annotated[float, Meta(gt=0, le=MAX_MM)]
+Weight = Annotated[float, Meta(ge=0, le=1e6)]
 Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
 
 
@@ -38,7 +46,7 @@ class JobSection(_S, kw_only=True):
     cell_id: Name = "cell1"
     kind: Literal["mpc", "sequence"] = "mpc"
     max_cycles: Annotated[int, Meta(ge=1, le=100)] = 6
-    tolerance_mm: PosFloat = 1.5
+    tolerance_mm: PosMm = 1.5
     twin: str = ""
     description: str = ""
 
@@ -46,43 +54,46 @@ class JobSection(_S, kw_only=True):
 class TargetSection(_S, kw_only=True):
     deflection_mm: Annotated[list[float], Meta(min_length=N_TRACKERS, max_length=N_TRACKERS)] | None = None
     curve: str | None = None
-    scale_mm: float = 1.0
+    scale_mm: Mm = 1.0
 
 
 class AdaptationSection(_S, kw_only=True):
     enabled: bool = True
     forgetting: Annotated[float, Meta(gt=0, le=1)] = 0.9
-    p0: PosFloat = 0.001
-    error_trigger_mm: PosFloat = 3.0
-    stagnation_mm: PosFloat = 3.0
-    max_p_trace: PosFloat = 1.0
+    p0: Annotated[float, Meta(gt=0, le=1e3)] = 0.001
+    error_trigger_mm: PosMm = 3.0
+    stagnation_mm: PosMm = 3.0
+    max_p_trace: Annotated[float, Meta(gt=0, le=1e6)] = 1.0
 
 
 class MpcSection(_S, kw_only=True):
     horizon: Annotated[int, Meta(ge=1, le=30)] = 6
-    q_lifted: Annotated[float, Meta(ge=0)] = 1.0
-    q_reduced: Annotated[list[Annotated[float, Meta(ge=0)]], Meta(min_length=1)] = msgspec.field(default_factory=lambda: [20.0, 10.0, 10.0, 1.0])
-    terminal_scale: Annotated[float, Meta(ge=0)] = 0.1
-    r: Annotated[float, Meta(gt=0)] = 1e-5
-    coeff_min_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [-60.0] * 5)
-    coeff_max_mm: Annotated[list[float], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [60.0] * 5)
-    end_margin_mm: Annotated[float, Meta(ge=0)] = 0.5
-    max_change_mm: PosFloat | None = None
+    q_lifted: Weight = 1.0
+    q_reduced: Annotated[list[Weight], Meta(min_length=1, max_length=1000)] = msgspec.field(default_factory=lambda: [20.0, 10.0, 10.0, 1.0])
+    terminal_scale: Annotated[float, Meta(ge=0, le=1e3)] = 0.1
+    r: Annotated[float, Meta(ge=1e-12, le=1e6)] = 1e-5  # > 0: with R = 0 the QP has no unique solution
+    coeff_min_mm: Annotated[list[Mm], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [-60.0] * 5)
+    coeff_max_mm: Annotated[list[Mm], Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [60.0] * 5)
+    end_margin_mm: Annotated[float, Meta(ge=0, le=MAX_MM)] = 0.5
+    max_change_mm: PosMm | None = None
     # The condensed QP's solver: DAQP (active set, exact, the default) or OSQP (the paper's ADMM).
     solver: Literal["daqp", "osqp"] = "daqp"
+    # A twin whose A has spectral radius >= 1 predicts shapes that grow without bound: refused unless
+    # the plan says so here (a deliberate experiment with such a twin).
+    allow_unstable_twin: bool = False
 
 
 class EnvelopeSection(_S, kw_only=True):
-    z_min_mm: float = -40.0
-    z_max_mm: float = 10.0
+    z_min_mm: Mm = -40.0
+    z_max_mm: Mm = 10.0
 
 
 class MotionSection(_S, kw_only=True):
     # The arm's and the Vicon's command contracts bound these: a plan outside them is refused here, at load.
     force_limit_n: Annotated[float, Meta(gt=0, le=MAX_FORCE_LIMIT_N)] = 400.0
     capture_frames: Annotated[int, Meta(ge=1, le=MAX_FRAMES)] = 10
-    max_model_error_mm: PosFloat | None = None
-    resync_limit_mm: PosFloat = 3.0  # a resumed job continues only if the strip is where the log says
+    max_model_error_mm: PosMm | None = None
+    resync_limit_mm: PosMm = 3.0  # a resumed job continues only if the strip is where the log says
 
 
 class SequencePart(_S, kw_only=True):
@@ -227,3 +238,5 @@ def _check(plan: Plan, where: str) -> None:
             raise BadInput(f"{where}: timeouts.{state}", f"not a state with a timeout (known: {', '.join(DEFAULT_TIMEOUTS_S)})")
         if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
             raise BadInput(f"{where}: timeouts.{state}", f"expected a number of seconds > 0, got {value!r}")
+        if value > MAX_TIMEOUT_S:
+            raise BadInput(f"{where}: timeouts.{state}", f"expected at most {MAX_TIMEOUT_S:.0f} s, got {value!r}")

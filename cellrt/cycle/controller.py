@@ -56,6 +56,10 @@ def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:
         raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
     if len(plan.mpc.q_reduced) != twin.r:
         raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
+    rho = float(np.max(np.abs(np.linalg.eigvals(twin.A))))
+    if rho >= 1.0 and not plan.mpc.allow_unstable_twin:
+        raise BadInput(where, f"A has spectral radius {rho:.3f} >= 1: the twin's predictions grow without bound "
+                              "(refused unless the plan says [mpc] allow_unstable_twin = true)")
 
 
 def rls_config(plan: Any) -> RlsConfig:

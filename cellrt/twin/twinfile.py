@@ -126,6 +126,7 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise BadInput(where, "no such twin file")
     if path.is_dir():
         raise BadInput(where, f"is a directory, expected a {SUFFIX} file")
+    _check_sizes(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -135,6 +136,36 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise BadInput(where, f"not a twin file (unreadable npz: {e})") from None
     except MemoryError:  # a tampered .npy header can declare any shape: bad input, not a crash
         raise BadInput(where, "not a twin file (an array declares a size beyond memory)") from None
+
+
+MAX_ARRAYS = 256
+MAX_UNPACKED_BYTES = 256 * 1024 * 1024  # a paper-size twin unpacks to about 1 MB
+
+
+def _check_sizes(path: Path) -> None:
+    """Before anything is decompressed: the entries' unpacked sizes (zip directory) and each array's
+    declared size (its .npy header) are bounded and agree, so a small file cannot unpack to gigabytes."""
+    where = str(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            if len(infos) > MAX_ARRAYS:
+                raise BadInput(where, f"not a twin file ({len(infos)} arrays, at most {MAX_ARRAYS})")
+            total = sum(i.file_size for i in infos)
+            if total > MAX_UNPACKED_BYTES:
+                raise BadInput(where, f"not a twin file (its arrays unpack to {total / 1e6:.0f} MB, "
+                                      f"at most {MAX_UNPACKED_BYTES / 1e6:.0f} MB)")
+            for info in infos:
+                with zf.open(info) as f:
+                    major, _ = np.lib.format.read_magic(f)
+                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(f, max_header_size=10_000)
+                declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if declared > info.file_size:
+                    raise BadInput(where, f"not a twin file (array {info.filename!r} declares {declared} bytes, "
+                                          f"its entry holds {info.file_size})")
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as e:
+        raise BadInput(where, f"not a twin file (unreadable npz: {e})") from None
 
 
 def load(path: str | Path) -> Twin:

@@ -360,6 +360,21 @@ def _tw_huge_shape(p, raw, head):
         z.writestr("bomb.npy", bomb)
 
 
+def _tw_unpacks_huge(p, raw, head):
+    """An extra array of 300 MB of zeros, deflated to a few hundred kB (it used to be unpacked, whole)."""
+    with zipfile.ZipFile(p, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for k, v in raw.items():
+            b = io.BytesIO()
+            np.lib.format.write_array(b, v)
+            z.writestr(k + ".npy", b.getvalue())
+        with z.open("extra.npy", "w", force_zip64=True) as f:
+            n = 300 * 1024 * 1024 // 8
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (n,)})
+            chunk = bytes(8 * 1024 * 1024)
+            for _ in range(n * 8 // len(chunk)):
+                f.write(chunk)
+
+
 def _tw_header_float(p, raw, head):
     """The header stored as floats instead of UTF-8 bytes."""
     with open(p, "wb") as f:
@@ -389,7 +404,8 @@ TWIN_CASES = {
     "plain-export": (_tw_plain_export, "no __header__/__sha256__", ""),
     "pickled-extra": (_tw_pickled_extra, "Object arrays cannot be loaded", ""),
     "pickled-A": (_tw_pickled_a, "Object arrays cannot be loaded", ""),
-    "huge-declared-shape": (_tw_huge_shape, "beyond memory", ""),
+    "huge-declared-shape": (_tw_huge_shape, "declares 800000000000 bytes, its entry holds", "'bomb.npy'"),
+    "unpacks-huge": (_tw_unpacks_huge, "its arrays unpack to 311 MB, at most 268 MB", ""),
 }
 
 
@@ -797,3 +813,21 @@ def test_bad_cell_file_is_exit_2_one_line(case, command, file_runs):
         assert f"{case.path}: {case.key}" in line, line
     assert case.fragment in line, line
     assert not run.out.exists() and not run.out.with_name(run.out.name + ".part").exists()
+
+
+def test_an_unstable_twin_is_refused_unless_the_plan_allows_it(tmp_path):
+    """A with spectral radius 1.47 (re-signed): the job used to end `done` 19 mm off."""
+    from cellrt.dryrun import DryRunOptions, prepare
+
+    raw, _ = _twin_raw()
+    A = raw["A"].astype(np.float64)
+    A *= 1.47 / float(np.max(np.abs(np.linalg.eigvals(A))))
+    twin = tmp_path / "unstable.twin.npz"
+    _write_twin(twin, _arr(raw, A=A))
+    plan = tmp_path / "plan.toml"
+    plan.write_text(BASE_PLAN.replace(str(TWIN), str(twin)))
+    with pytest.raises(BadInput, match=r"A has spectral radius 1\.470 >= 1: .*allow_unstable_twin = true") as e:
+        prepare(DryRunOptions(plan=str(plan)))
+    assert e.value.where == str(twin)
+    plan.write_text(BASE_PLAN.replace(str(TWIN), str(twin)) + "\n[mpc]\nallow_unstable_twin = true\n")
+    assert prepare(DryRunOptions(plan=str(plan))).twin.A.shape == A.shape

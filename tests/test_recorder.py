@@ -162,7 +162,10 @@ def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(ro
                             congestion_control=zenoh.CongestionControl.BLOCK)
             peak = max(peak, proc.memory_info().rss)
         bus.publish(f"cell/{CELL}/test/after", m.Heartbeat(node="x", seq=1))  # small ones still get through
-        for _ in range(25):
+        stats: list[m.RecorderStats] = []
+        bus.subscribe(f"cell/{CELL}/recorder/stats", m.RecorderStats, lambda msg, key: stats.append(msg))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (stats and stats[-1].oversize >= 5):
             peak = max(peak, proc.memory_info().rss)
             time.sleep(0.2)
     assert procs.stop(rec) == 0

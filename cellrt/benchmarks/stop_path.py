@@ -5,8 +5,8 @@ protocol fakes (fakes/protocol_cell.py) are started here; `cellrt run PLAN --cel
 with the real drivers (ur_rtde, the Vicon SDK) against them. A probe on the bus watches the runtime's
 transitions; once the runtime is `delay_s` into the forward pass of cycle 1 the fake controller is
 told to `freeze`: it stops sending state and ignores everything on RTDE, while the ur_rtde child
-is busy streaming. The arm driver's monitor reports the frozen stream as a Fault (its stamp_ns is
-"the fault"); the fake controller logs the wall time and channel (rtde, script, dashboard) of every
+is busy streaming. The first Fault after that (the arm's monitor: a frozen stream; or the runtime:
+the pass failed on stale state) is "the fault"; the fake controller logs the wall time and channel (rtde, script, dashboard) of every
 stop it receives. The figure is the time from the fault to the first stop the controller received
 after the freeze. The fake stays frozen until the job has ended: a stop that only arrives when
 the cell is torn down shows up as a late stop, or none.
@@ -37,7 +37,7 @@ class StopOutcome:
     output: str
     log_path: Path
     freeze_ns: int | None = None
-    fault_ns: int | None = None  # the arm driver's Fault (frozen/hung) as logged
+    fault_ns: int | None = None  # the first Fault after the freeze (the arm's or the runtime's), as logged
     stops: list[tuple[float, str]] = field(default_factory=list)  # (wall s, channel) at the controller
     faults: list[dict] = field(default_factory=list)
 
@@ -61,7 +61,8 @@ class StopOutcome:
                 f"stop_ms {self.stop_ms}, faults {self.faults}, output {self.output[-2500:]!r}")
 
 
-def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.0) -> StopOutcome:
+def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.0,
+                    arm_options: dict | None = None) -> StopOutcome:
     """One protocol-level job with the fake UR frozen `delay_s` into the first forward pass."""
     from cellrt.bus import Bus, BusConfig
     from cellrt.launch import ProcessGroup
@@ -75,7 +76,8 @@ def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.
     freeze_ns: list[int] = []
     with ProcessGroup(workdir) as group:
         start_router(group, ep)
-        cell = start_fakes(group, ProtocolCellConfig(ep, "cell1", {}, seed=1, work_dir=workdir))
+        cell = start_fakes(group, ProtocolCellConfig(ep, "cell1", {}, seed=1, work_dir=workdir,
+                                                             arm_options=dict(arm_options or {})))
 
         def freeze() -> None:
             freeze_ns.append(time.time_ns())
@@ -109,7 +111,9 @@ def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.
         for msg in iter_log(log_path, LogState(path=log_path)):
             if msg.type_name == "Fault":
                 res.faults.append(json.loads(msg.data))
-    arm = [f for f in res.faults if f["node"] == topics.ARM and f["cause"] in ("frozen", "hung")]
-    if arm:
-        res.fault_ns = min(int(f["stamp_ns"]) for f in arm)
+    # The first fault after the freeze, whoever saw it first: the arm's monitor (a frozen or hung stream),
+    # or the runtime (the pass failed when the servo loop found its state stale).
+    after = [int(f["stamp_ns"]) for f in res.faults if res.freeze_ns is not None and int(f["stamp_ns"]) >= res.freeze_ns]
+    if after:
+        res.fault_ns = min(after)
     return res

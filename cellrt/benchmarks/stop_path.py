@@ -65,8 +65,7 @@ def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.
                     arm_options: dict | None = None) -> StopOutcome:
     """One protocol-level job with the fake UR frozen `delay_s` into the first forward pass."""
     from cellrt.bus import Bus, BusConfig
-    from cellrt.launch import ProcessGroup
-    from fakes.cell import start_router
+    from cellrt.launch import ProcessGroup, start_router
     from fakes.protocol_cell import ProtocolCellConfig, start_fakes
 
     workdir = Path(workdir)

@@ -344,6 +344,35 @@ def assign_unlabelled(points: Sequence[Sequence[float]] | np.ndarray, expected: 
     return out
 
 
+def assign_along_strip(points: Sequence[Sequence[float]] | np.ndarray, expected: Mapping[str, np.ndarray],
+                       gate_mm: float, layout: Layout = DEFAULT_LAYOUT) -> dict[str, np.ndarray]:
+    """Labels for the strip's unlabelled markers, tracker pair by tracker pair from the clamped end.
+
+    A cycle of forming moves the free end by tens of mm from where the last capture saw it, too far
+    for a nearest-marker gate; near the clamp it moves little. So each pair is looked for where it
+    was plus the displacement the pairs found before it predict (linear in y from the last two), and
+    `assign_unlabelled` names it within gate_mm of that prediction."""
+    remaining = [np.asarray(p, dtype=float) for p in np.asarray(points, dtype=float).reshape(-1, 3)]
+    out: dict[str, np.ndarray] = {}
+    found: list[tuple[float, np.ndarray]] = []  # (y of the pair, its displacement from expected)
+    for i, y in enumerate(layout.tracker_y_mm, start=1):
+        pair = [lb for lb in (f"T{i}L", f"T{i}R") if lb in expected]
+        if not pair:
+            continue
+        if len(found) >= 2:
+            (y0, d0), (y1, d1) = found[-2], found[-1]
+            shift = d1 + (d1 - d0) * (y - y1) / (y1 - y0)
+        else:
+            shift = found[-1][1] if found else np.zeros(3)
+        got = assign_unlabelled(remaining, {lb: np.asarray(expected[lb], dtype=float) + shift for lb in pair}, gate_mm)
+        for lb, p in got.items():
+            out[lb] = p
+            remaining = [q for q in remaining if q is not p and not np.array_equal(q, p)]
+        if got:
+            found.append((y, np.mean([got[lb] - np.asarray(expected[lb], dtype=float) for lb in got], axis=0)))
+    return out
+
+
 def pose_matrix(xyz_mm: Sequence[float], rpy_deg: Sequence[float]) -> np.ndarray:
     """4x4 transform from a translation (mm) and roll-pitch-yaw (deg, R = Rz(yaw) Ry(pitch) Rx(roll))."""
     r, p, y = (math.radians(a) for a in rpy_deg)

@@ -256,7 +256,7 @@ class ViconBackend:
             if expected is None:
                 expected = self._expected(out)
             if expected:
-                out.update(geometry.assign_unlabelled(points, expected, self.cfg.assign_gate_mm))
+                out.update(geometry.assign_along_strip(points, expected, self.cfg.assign_gate_mm, LAYOUT))
         return out
 
     def _expected(self, gripper: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

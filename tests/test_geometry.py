@@ -148,3 +148,20 @@ def test_layout_and_pose_helpers() -> None:
     assert np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3)) and np.linalg.det(t[:3, :3]) == pytest.approx(1.0)
     pts = np.random.default_rng(0).normal(size=(5, 3))
     assert np.allclose(geometry.to_coupon(t, geometry.to_world(t, pts)), pts)
+
+
+def test_unlabelled_markers_of_a_strip_bent_since_the_last_capture_get_their_labels():
+    """The free end moved 40 mm since the expected positions were taken: pair by pair from the clamp."""
+    from cellrt.geometry import DEFAULT_LAYOUT, assign_along_strip, assign_unlabelled, tracker_labels
+
+    flat = {k: DEFAULT_LAYOUT.nominal(k) for k in tracker_labels()}
+    ys = np.array(DEFAULT_LAYOUT.tracker_y_mm)
+    bend = -40.0 * ((ys - ys[0]) / (ys[-1] - ys[0])) ** 2  # z'' of each tracker, 0 at the clamp, -40 at the tip
+    bent = {k: p + np.array([0.0, 0.0, bend[int(k[1:-1]) - 1]]) for k, p in flat.items()}
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(bent))
+    points = np.stack(list(bent.values()))[order]
+    named = assign_along_strip(points, flat, gate_mm=15.0)
+    assert set(named) == set(bent) and all(np.allclose(named[k], bent[k]) for k in bent)
+    # Nearest-to-where-it-was alone cannot follow the free end that far.
+    assert len(assign_unlabelled(points, flat, gate_mm=15.0)) < len(bent)

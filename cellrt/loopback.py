@@ -48,13 +48,16 @@ def key_matches(pattern: str, key: str) -> bool:
 
 
 class _Bytes:
-    """What zenoh's ZBytes offers the Bus: `to_bytes()`."""
+    """What zenoh's ZBytes offers the Bus: `to_bytes()` and its length."""
 
     def __init__(self, data: bytes) -> None:
         self._data = bytes(data)
 
     def to_bytes(self) -> bytes:
         return self._data
+
+    def __len__(self) -> int:
+        return len(self._data)
 
 
 def _zbytes(data: Any) -> _Bytes | None:

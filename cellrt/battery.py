@@ -208,14 +208,27 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
     return "\n".join(lines)
 
 
+# The planning methods a battery compares: the plan as shipped, and the paper's method (aim at the
+# target, RLS on the paper's triggers with P0 = p0 I, no change bound) on the same plan otherwise.
+METHODS: dict[str, dict[str, dict[str, Any]]] = {
+    "plan": {},
+    "paper": {
+        "mpc": {"method": "paper", "max_change_mm": None},
+        "adaptation": {"error_trigger_mm": 3.0, "stagnation_mm": 3.0, "forgetting": 0.9, "exclude_h2": None},
+    },
+}
+
+
 def job_plan(t: Target, method: str | None = None) -> str:
+    """The plan of target t's job: the target's plan with its target shape, its lot's [fake] table,
+    and the method's settings (None or "plan": the plan's own)."""
     tables: dict[str, dict[str, Any]] = {
         "job": {"name": f"battery-{t.name}", "description": None},
         "target": {"__replace__": True, "deflection_mm": list(t.deflection_mm)},
         "fake": {"__replace__": True, **t.lot.fake},
     }
-    if method is not None:
-        tables["mpc"] = {"method": method}
+    for name, values in METHODS[method or "plan"].items():
+        tables[name] = {**tables.get(name, {}), **values}
     return plan_text(t.plan.read_text(), t.plan.parent, tables)
 
 
@@ -309,7 +322,7 @@ def run_dry(t: Target, adapt: bool, method: str | None, work: Path) -> Run:
     t0 = time.monotonic()
     code, res, log_path, _ = run_job(DryRunOptions(plan=str(path), log=str(work / f"{tag}.mcap"), adapt=adapt,
                                                    seed=t.seed, quiet=True))
-    run = Run(t, adapt, method or getattr(plan.mpc, "method", "paper"), code, tolerance_mm=plan.job.tolerance_mm,
+    run = Run(t, adapt, method or "plan", code, tolerance_mm=plan.job.tolerance_mm,
               max_cycles=plan.job.max_cycles, box=(tuple(plan.mpc.coeff_min_mm), tuple(plan.mpc.coeff_max_mm)),
               wall_s=time.monotonic() - t0)
     if res is not None:
@@ -397,51 +410,49 @@ def table(runs: Sequence[Run]) -> str:
 
 
 def run_in_process(t: Target, adapt: bool, method: str | None, work: Path) -> Run:
-    """For tuning only, never the figures of record: the runtime's own decision steps (measure,
-    update, stop, plan) on the plant in this process, no drivers, no recorder, no timing. Markers
-    come from the plant with Vicon noise, through the same geometry as on the cell."""
+    """For tuning only, never the figures of record: the runtime's decision core
+    (`FormingController`: update, stop, plan) on the plant in this process, no bus, no drivers, no
+    recorder. Markers come from the plant with Vicon noise, through the same geometry as on the cell."""
     import time
 
-    from cellrt import messages as m
-    from cellrt.bus import Bus, BusConfig
-    from cellrt.errors import JobFault
-    from cellrt.launch import free_endpoint
-    from cellrt.runtime import Runtime
+    from cellrt import geometry
+    from cellrt.cycle.controller import FormingController
+    from cellrt.planning import MpcError
     from cellrt.twin import twinfile
     from fakes.plant import Plant, PlantParams
 
     path = work / f"{t.name}-inproc.toml"
     path.write_text(job_plan(t, method))
     plan = planlib.load(path)
-    plan.path, plan.text = str(path), path.read_text()
+    path.unlink(missing_ok=True)
     twin = twinfile.load(plan.twin_path)
     plant = Plant(PlantParams.from_dict(t.lot.fake, "lot"), seed=t.seed, coupon=0)
     t0 = time.monotonic()
 
-    def snapshot(rt: Runtime) -> None:
+    def measure() -> np.ndarray:
         rng = np.random.default_rng([t.seed, plant.cycle, 0x51C0])
         labels, xyz, occ = plant.marker_array(rng, plan.motion.capture_frames)
-        markers = [m.Marker(label=k, position_mm=[float(v) for v in p], occluded=bool(o))
-                   for k, p, o in zip(labels, xyz, occ, strict=True)]
-        rt._measured(m.Snapshot(deflection_mm=[0.0] * 8, markers=markers))
+        seen = {k: xyz[i] for i, k in enumerate(labels) if not occ[i]}
+        return geometry.deflection_from_markers(seen, plant.layout)[0]
 
-    code = 0
-    with Bus(BusConfig.router(free_endpoint()), plan.job.cell_id, "runtime") as bus:
-        rt = Runtime(plan, twin, bus, adapt=adapt)
-        snapshot(rt)
-        rt._record_cycle(None)
-        try:
-            while not rt._finished():
-                rt._plan()
-                rt.cycle += 1
-                plant.run_cycle(rt.toolpath_applied)
-                snapshot(rt)
-                rt._update()
-        except JobFault:
-            code = 1
-    run = Run(t, adapt, method or getattr(plan.mpc, "method", "paper"), code, tolerance_mm=plan.job.tolerance_mm,
-              max_cycles=plan.job.max_cycles, box=(tuple(plan.mpc.coeff_min_mm), tuple(plan.mpc.coeff_max_mm)),
-              wall_s=time.monotonic() - t0)
-    fill(run, rt.result.cycles)
-    path.unlink(missing_ok=True)
-    return run
+    ctl = FormingController(plan, twin, adapt)
+    ctl.observe(measure())
+    errors, measured, updates, first, code = [ctl.max_error_mm()], [ctl.x.tolist()], 0, None, 0
+    try:
+        while not ctl.should_stop().stop:
+            move = ctl.plan_next()
+            first = move.coeffs_mm.tolist() if first is None else first
+            ctl.begin_cycle()
+            plant.run_cycle(move.toolpath_mm)
+            ctl.observe(measure())
+            up = ctl.update()
+            if up.model_fault:
+                code = 1
+                break
+            updates += up.updated
+            errors.append(ctl.max_error_mm())
+            measured.append(ctl.x.tolist())
+    except MpcError:
+        code = 1
+    return Run(t, adapt, method or "plan", code, errors, measured, first, plan.job.tolerance_mm, plan.job.max_cycles,
+               (tuple(plan.mpc.coeff_min_mm), tuple(plan.mpc.coeff_max_mm)), updates, time.monotonic() - t0)

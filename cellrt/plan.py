@@ -64,6 +64,9 @@ class AdaptationSection(_S, kw_only=True):
     error_trigger_mm: PosMm = 3.0
     stagnation_mm: PosMm = 3.0
     max_p_trace: Annotated[float, Meta(gt=0, le=1e6)] = 1.0
+    # Keep P orthogonal to the h2 direction c1 (no toolpath excites it): forgetting then cannot wind
+    # it up, and max_p_trace bounds only what data can correct (cellrt/twin/rls.py).
+    exclude_h2: bool = False
 
 
 class MpcSection(_S, kw_only=True):
@@ -81,6 +84,12 @@ class MpcSection(_S, kw_only=True):
     # A twin whose A has spectral radius >= 1 predicts shapes that grow without bound: refused unless
     # the plan says so here (a deliberate experiment with such a twin).
     allow_unstable_twin: bool = False
+    # "paper": aim at the target; "safe": aim a share of the way there that the twin's measured
+    # prediction error says cannot overshoot (cellrt/approach.py).
+    method: Literal["paper", "safe"] = "paper"
+    approach_prior: Annotated[float, Meta(ge=0, le=100)] = 1.0  # rho before the first measured cycle
+    approach_min: Annotated[float, Meta(ge=0, le=100)] = 0.1
+    approach_max: Annotated[float, Meta(ge=0, le=100)] = 3.0
 
 
 class EnvelopeSection(_S, kw_only=True):
@@ -231,6 +240,8 @@ def _check(plan: Plan, where: str) -> None:
         raise BadInput(f"{where}: envelope", f"z_min_mm ({e.z_min_mm}) must be below z_max_mm ({e.z_max_mm})")
     if not e.z_min_mm <= 0.0 <= e.z_max_mm:
         raise BadInput(f"{where}: envelope", "every toolpath starts at z = 0, so the envelope must contain 0")
+    if mpc.approach_min > mpc.approach_max:
+        raise BadInput(f"{where}: mpc.approach_min", f"must not exceed mpc.approach_max ({mpc.approach_max})")
     if any(lo >= hi for lo, hi in zip(mpc.coeff_min_mm, mpc.coeff_max_mm, strict=True)):
         raise BadInput(f"{where}: mpc.coeff_min_mm", "each minimum must be below its maximum in mpc.coeff_max_mm")
     for state, value in plan.timeouts.items():

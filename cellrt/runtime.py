@@ -137,6 +137,7 @@ class Runtime(CycleModel):
             self.ctl.restore(Restored(
                 cycle=point.cycle, measured_mm=[np.asarray(r.measured_mm, dtype=float) for r in recs],
                 last_toolpath_mm=None if recs[-1].toolpath_mm is None else np.asarray(recs[-1].toolpath_mm, dtype=float),
+                last_predicted_mm=None if recs[-1].predicted_mm is None else np.asarray(recs[-1].predicted_mm, dtype=float),
                 b_after=point.b_after, b=point.b, p=point.p, rls_updates=point.rls_updates,
             ))
         except ValueError as e:

@@ -15,19 +15,42 @@ from pathlib import Path
 from cellrt import battery
 
 
+def paper_table(runs: list[battery.Run]) -> str:
+    """The README's paper table from the shipped targets' runs (seeds in order), one row per method."""
+    rows = ["| target | method | RLS update | final max error, mm (seeds in order) | mean | within 1.5 mm | cycles used |",
+            "|---|---|---|---|---|---|---|"]
+    for name in battery.SHIPPED:
+        for method in dict.fromkeys(r.method for r in runs):
+            for adapt in (True, False):
+                sel = sorted((r for r in runs if r.target.kind == "shipped" and r.target.name.startswith(f"{name}-s")
+                              and r.method == method and r.adapt == adapt), key=lambda r: r.target.seed)
+                if not sel:
+                    continue
+                finals = [r.final_mm for r in sel]
+                rows.append(f"| {name} | {method} | {'on' if adapt else 'off'} | {', '.join(f'{v:.2f}' for v in finals)} | "
+                            f"{sum(finals) / len(finals):.2f} | {sum(r.success for r in sel)}/{len(sel)} | "
+                            f"{', '.join(str(r.cycles) for r in sel)} |")
+    return "\n".join(rows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--per-lot", type=int, default=20, help="reachable targets per lot")
     ap.add_argument("--shipped-seeds", type=int, default=10)
     ap.add_argument("--set", type=int, default=0, choices=(0, 1), help="0: the reported seed set, 1: tuning")
-    ap.add_argument("--methods", default="", help="comma-separated [mpc] methods (default: the plan's own)")
+    ap.add_argument("--methods", default="plan,paper",
+                    help="comma-separated: plan (the plans as shipped), paper (the paper's method)")
     ap.add_argument("--out", help="also write the markdown here")
     ap.add_argument("--json", help="also write every run's course here")
     a = ap.parse_args()
-    methods = [m.strip() for m in a.methods.split(",") if m.strip()] or [None]
+    methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in battery.METHODS]
+    if unknown or not methods:
+        print(f"--methods: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(battery.METHODS)}", file=sys.stderr)
+        return 2
     targets = battery.battery(a.per_lot, a.shipped_seeds, a.set)
     runs = battery.run_battery(targets, methods, lambda s: print(s, file=sys.stderr, flush=True))
-    text = [battery.table(runs), ""]
+    text = [battery.table(runs), "", paper_table(runs), ""]
     for method in dict.fromkeys(r.method for r in runs):
         figs = battery.figures(runs, method)
         text.append(f"method {method}: " + ", ".join(f"{k} {v:.3g}" for k, v in figs.items()))

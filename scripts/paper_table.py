@@ -1,7 +1,8 @@
 """The paper's adaptive-versus-static table, reproduced on the fake cell.
 
 Every entry is a whole `cellrt dry-run` (router, recorder, fake world and drivers as processes,
-the real bus), 5 plant seeds per row. Usage: python scripts/paper_table.py [--seeds 5] [--out FILE.md]
+the real bus), 10 plant seeds per row. Usage: python scripts/paper_table.py [--seeds 10] [--out FILE.md]
+(`scripts/forming_battery.py` prints the same table from its shipped-target runs, both methods.)
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ PAPER = {("large", True): "2.79 mm, 6 cycles", ("large", False): "12.64 mm, stag
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", help="also write the markdown table here")
     a = ap.parse_args()
     rows = ["| target | RLS update | final max error, mm (seeds 1..N) | mean | cycles used | paper |",

@@ -101,3 +101,25 @@ def test_a_log_recorded_before_the_decision_core_still_replays_identical(capsys)
     assert len(r["cycles"]) == 6
     assert sum(bool(c["replayed"]["rls_updated"]) for c in r["cycles"]) == 4
     assert "attachment" in r["twin"]["source"]  # the file the job ran with is not in this repository
+
+
+def test_replay_reproduces_the_papers_method(tmp_path, capsys) -> None:
+    """The shipped plans plan the safe way (the module's log); the paper's method (aim at the target,
+    RLS on its triggers, P0 = p0 I) stays selectable and replays as exactly."""
+    import subprocess
+    import sys
+
+    text = (ROOT / "plans" / "large-deformation.toml").read_text()
+    text = text.replace('twin = "twins/default.twin.npz"', f'twin = "{ROOT / "plans" / "twins" / "default.twin.npz"}"')
+    text = text.replace('method = "safe"', 'method = "paper"').replace("exclude_h2 = true", "exclude_h2 = false")
+    text = text.replace("error_trigger_mm = 0.2", "error_trigger_mm = 3.0")
+    plan = tmp_path / "paper.toml"
+    plan.write_text(text)
+    log = tmp_path / "paper.mcap"
+    r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan), "--log", str(log), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert log.exists(), r.stderr[-2000:]
+    code, out, _ = run_cli(["replay", str(log), "--json"], capsys)
+    rep = json.loads(out)
+    assert code == 0 and rep["identical"], rep["differences"]
+    assert len(rep["cycles"]) >= 2 and any(c["replayed"]["rls_updated"] for c in rep["cycles"])

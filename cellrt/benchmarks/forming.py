@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from cellrt import battery
 
-METHODS: tuple[str | None, ...] = (None,)
+METHODS = ("plan", "paper")
 
 
 def run(report) -> dict[str, float]:

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from cellrt import approach
 from cellrt import messages as m
 from cellrt.errors import BadInput
 from cellrt.planning import CondensedMpc, MpcLimits, MpcResult, MpcWeights
@@ -71,7 +72,19 @@ def rls_config(plan: Any) -> RlsConfig:
         p_trace_cap=a.max_p_trace,
         error_threshold_mm=a.error_trigger_mm,
         stagnation_threshold_mm=a.stagnation_mm,
+        null_directions=(tuple(float(v) for v in chebyshev.start_row(m.N_CHEB)),) if a.exclude_h2 else (),
     )
+
+
+def plan_reference(plan: Any, twin: Twin, x: np.ndarray, target: np.ndarray, last_rel_error: float | None,
+                   z_target: np.ndarray) -> np.ndarray:
+    """The lifted reference the MPC plans toward: the target (method "paper") or the safe-side
+    share of the way there (method "safe", cellrt/approach.py)."""
+    mp = plan.mpc
+    if mp.method != "safe":
+        return z_target
+    rho = approach.uncertainty(last_rel_error, mp.approach_prior, mp.approach_min, mp.approach_max)
+    return twin.lift(approach.reference(x, target, rho))
 
 
 def toolpath_message(u: np.ndarray, job_id: str, cycle: int) -> m.Toolpath:
@@ -119,6 +132,7 @@ class Restored:
     cycle: int
     measured_mm: list[np.ndarray]  # cycles 0..cycle
     last_toolpath_mm: np.ndarray | None
+    last_predicted_mm: np.ndarray | None = None  # the twin's prediction of the last measured shape
     b_after: dict[int, np.ndarray] = field(default_factory=dict)  # B after the RLS update of cycle k
     b: np.ndarray | None = None
     p: np.ndarray | None = None
@@ -146,6 +160,7 @@ class FormingController:
         self.pred: np.ndarray | None = None
         self.u_applied: np.ndarray | None = None
         self.toolpath_applied: np.ndarray | None = None
+        self.last_rel_error: float | None = None  # the twin's last relative prediction error (approach)
 
     # --- measurements ---------------------------------------------------------------------
 
@@ -176,7 +191,8 @@ class FormingController:
         assert self.x is not None, "no measurement to plan from"
         z0 = self.twin.lift(self.x)
         prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
-        res = self.mpc.solve(z0, self.z_target, z_prev_mm=prev, warm_start=self.warm_start)
+        z_ref = plan_reference(self.plan, self.twin, self.x, self.target, self.last_rel_error, self.z_target)
+        res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
         u = res.first_coeffs_mm
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
@@ -199,6 +215,7 @@ class FormingController:
         assert self.x is not None and self.x_prev is not None and self.pred is not None and self.u_applied is not None
         a = self.plan.adaptation
         d = decide(self.x, self.pred, self.x_prev, a.error_trigger_mm, a.stagnation_mm)
+        self.last_rel_error = approach.relative_error(self.x_prev, self.pred, self.x, self.plan.job.tolerance_mm)
         out = Update(self.cycle, d)
         limit = self.plan.motion.max_model_error_mm
         if limit is not None and d.max_error_mm > limit:
@@ -238,6 +255,9 @@ class FormingController:
         self.x_prev = np.asarray(r.measured_mm[-2], dtype=float) if len(r.measured_mm) > 1 else None
         if r.last_toolpath_mm is not None:
             self.toolpath_applied = np.asarray(r.last_toolpath_mm, dtype=float)
+        if self.x_prev is not None and r.last_predicted_mm is not None:
+            self.last_rel_error = approach.relative_error(self.x_prev, r.last_predicted_mm, self.x,
+                                                          self.plan.job.tolerance_mm)
         for j, x in enumerate(r.measured_mm[:-1]):
             if j in r.b_after:
                 self.set_b(r.b_after[j])

@@ -20,6 +20,13 @@ enormous gain. We bound tr(P) by `p_trace_cap` (default 100 tr(P0)) and rescale 
 onto the cap when it is exceeded; the gain then stays bounded while P keeps its
 shape (the directions it trusts least). Set `p_trace_cap=inf` to turn it off.
 
+Inputs that never vary along a direction (the MPC's h2: every toolpath has c1' u = 0) leave P
+along it untouched by the data, so forgetting inflates it by 1/lambda per update until it is most
+of the trace and the cap takes it out of the useful directions. With `null_directions` (rows), P
+is kept orthogonal to them (P0 = p0 Pi, Pi the projector onto their complement, P <- Pi P Pi after
+every update): B along them never changes (no input reaches it) and the cap counts only the
+directions inputs can excite.
+
 Triggers: update only when max |measured - predicted| > `error_threshold_mm` (3 mm),
 or when the sheet stagnates: max |measured_k+1 - measured_k| < `stagnation_threshold_mm` (3 mm).
 """
@@ -44,6 +51,7 @@ class RlsConfig:
     p_trace_cap: float | None = None  # None: 100 * trace(P0)
     error_threshold_mm: float = 3.0
     stagnation_threshold_mm: float = 3.0
+    null_directions: tuple[tuple[float, ...], ...] = ()  # input directions no input excites (h2)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.forgetting <= 1.0:
@@ -104,12 +112,18 @@ class Rls:
     def __post_init__(self) -> None:
         self.B = np.array(self.B, dtype=float)
         p = self.B.shape[1]
-        self.P = self.config.p0 * np.eye(p) if self.P is None else np.array(self.P, dtype=float)
+        self._proj = projector(self.config.null_directions, p)
+        self.P = self.config.p0 * self._proj if self.P is None else np.array(self.P, dtype=float)
+
+    @property
+    def rank(self) -> int:
+        """How many input directions P can learn along (p without null directions)."""
+        return int(round(float(np.trace(self._proj))))
 
     @property
     def trace_cap(self) -> float:
         cap = self.config.p_trace_cap
-        return 100.0 * self.config.p0 * self.B.shape[1] if cap is None else float(cap)
+        return 100.0 * self.config.p0 * self.rank if cap is None else float(cap)
 
     def update(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One RLS step on residual e (d_z,) = z*_{k+1} - A z_k and regressor u (p,); returns delta B."""
@@ -124,6 +138,8 @@ class Rls:
         delta = np.outer(e - self.B @ u, k)
         self.B = self.B + delta
         P = (P - np.outer(pu, pu) / denom) / lam
+        if self.config.null_directions:
+            P = self._proj @ P @ self._proj  # round-off must not grow back along a null direction
         P = 0.5 * (P + P.T)  # keep it symmetric against round-off
         tr = float(np.trace(P))
         if tr > self.trace_cap:
@@ -139,6 +155,16 @@ class Rls:
         """e = lift(x_meas) - A lift(x_prev), with the twin's fixed A; returns delta B."""
         e = twin.lift(x_meas_mm) - twin.A @ twin.lift(x_prev_mm)
         return self.update(e, u)
+
+
+def projector(directions: tuple[tuple[float, ...], ...], p: int) -> np.ndarray:
+    """I - V (V'V)^-1 V' for the rows V of `directions` (the identity without any)."""
+    if not directions:
+        return np.eye(p)
+    v = np.asarray(directions, dtype=float).T  # (p, k)
+    if v.shape[0] != p:
+        raise ValueError(f"null directions must have {p} entries, got {v.shape[0]}")
+    return np.eye(p) - v @ np.linalg.solve(v.T @ v, v.T)
 
 
 def batch_solution(

@@ -100,3 +100,50 @@ def test_update_from_measurement_moves_prediction_towards_measurement(twin_path)
     r.update_from_measurement(twin, x0, u, measured)
     after = np.abs(twin.with_B(r.B).step(twin.lift(x0), u) - z_star).max()
     assert after < before
+
+
+def _h2_inputs(seed: int, n: int) -> np.ndarray:
+    """Inputs as the MPC plans them: every one starts at z = 0 (c1' u = 0, h2)."""
+    from cellrt.planning import reduction_matrix
+
+    rng = np.random.default_rng(seed)
+    return rng.normal(scale=10.0, size=(n, 4)) @ reduction_matrix(5).T
+
+
+def test_the_h2_direction_stays_out_of_p() -> None:
+    from cellrt.twin import chebyshev
+
+    c1 = chebyshev.start_row()
+    rng = np.random.default_rng(3)
+    B0 = rng.normal(size=(12, 5))
+    us = _h2_inputs(3, 30)
+    es = us @ rng.normal(size=(12, 5)).T
+    plain = rls.Rls(B0, rls.RlsConfig(forgetting=0.9, p0=0.03, p_trace_cap=math.inf))
+    kept = rls.Rls(B0, rls.RlsConfig(forgetting=0.9, p0=0.03, p_trace_cap=math.inf, null_directions=(tuple(c1),)))
+    for e, u in zip(es, us, strict=True):
+        plain.update(e, u)
+        kept.update(e, u)
+    unit = c1 / np.linalg.norm(c1)
+    # Without the guard P along c1 only grows (no input reduces it): 0.03 / 0.9^30 after 30 updates.
+    assert unit @ plain.P @ unit == pytest.approx(0.03 / 0.9**30, rel=1e-6)
+    assert unit @ plain.P @ unit > 0.9 * np.trace(plain.P)
+    # With it, P has no component along c1, and B along c1 is where it started.
+    np.testing.assert_allclose(kept.P @ unit, 0.0, atol=1e-12)
+    np.testing.assert_allclose(kept.B @ c1, B0 @ c1, atol=1e-9)
+    default_cap = rls.Rls(B0, rls.RlsConfig(p0=0.03, null_directions=(tuple(c1),)))
+    assert kept.rank == 4 and default_cap.trace_cap == pytest.approx(100 * 0.03 * 4)  # 100 tr(P0), P0 rank 4
+    # What the inputs can excite is learned exactly as without the guard.
+    for u in us[-3:]:
+        np.testing.assert_allclose(kept.B @ u, plain.B @ u, rtol=1e-6, atol=1e-6)
+
+
+def test_the_trace_cap_counts_only_the_learnable_directions() -> None:
+    from cellrt.twin import chebyshev
+
+    c1 = tuple(chebyshev.start_row())
+    us = _h2_inputs(5, 200)
+    capped = rls.Rls(np.zeros((4, 5)), rls.RlsConfig(forgetting=0.9, p0=0.03, p_trace_cap=0.2, null_directions=(c1,)))
+    for u in us:
+        capped.update(np.zeros(4), u * 1e-3)  # tiny inputs: forgetting grows P, the cap holds it
+    assert np.trace(capped.P) <= 0.2 * (1 + 1e-12) and capped.capped > 0
+    np.testing.assert_allclose(capped.P @ np.asarray(c1), 0.0, atol=1e-12)

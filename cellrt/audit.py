@@ -16,7 +16,14 @@ Integrity (each failure is one line in `problems`):
   envelope (`cellrt.safety.toolpath_problem`);
 - sequence numbers: per channel, the MCAP sequence runs 0, 1, 2, ... without a gap, and the
   runtime's command sequence numbers grow by one;
-- the recorder reported no dropped samples.
+- the recorder reported no dropped samples, and its own counts add up (received = written +
+  dropped);
+- CRCs: every chunk, attachment and (in a closed file) the data section match what was written
+  (`cellrt.logread`); a damaged chunk's messages are not used and the log is not whole;
+- the job: exactly one JobMetadata and at most one JobEnd (exactly one in a closed log); every
+  message on the runtime's topics carries the job's id; the JobEnd agrees with the log (its
+  outcome with the machine's last state, its cycle count with the cycle records, its final error
+  with the last record, an operator's abort with an `aborted` outcome).
 
 Nothing from a log is executed: payloads are decoded into typed messages, the stored plan
 is parsed with tomllib (`cellrt.plan.loads`).
@@ -48,6 +55,9 @@ _DECODED: dict[str, type[m.Message]] = {
 }
 _TOPIC_SUFFIX = {"Snapshot": "/runtime/measured", "Toolpath": "/arm/toolpath"}
 INITIAL_STATES = ("preflight", "capture")
+# What an interrupted job leaves (its runtime died, the recorder closed the log): a problem for the
+# audit, and exactly what `cellrt resume` is for.
+NO_JOB_END = "the file was closed but the job's end is not in it (the recorder stopped first)"
 
 
 class _CommandSeq(msgspec.Struct):
@@ -57,7 +67,14 @@ class _CommandSeq(msgspec.Struct):
     job_id: str = ""
 
 
+class _JobOf(msgspec.Struct):
+    """Only the job id of a message on the runtime's topics (nothing else is decoded)."""
+
+    job_id: str = ""
+
+
 _command_seq = msgspec.json.Decoder(_CommandSeq)
+_job_of = msgspec.json.Decoder(_JobOf)
 
 
 @dataclass
@@ -78,6 +95,14 @@ class JobLog:
     toolpaths: dict[int, m.Toolpath] = field(default_factory=dict)
     faults: list[m.Fault] = field(default_factory=list)
     job_end: m.JobEnd | None = None
+    job_ends: list[m.JobEnd] = field(default_factory=list)
+    job_metadata_count: int = 0
+    # The job ids that messages on the runtime's own topics carry, with a count each.
+    runtime_job_ids: Counter[str] = field(default_factory=Counter)
+    # Operator requests as (log time, action, job id): the JobEnd must agree with them.
+    operator_requests: list[tuple[int, str, str]] = field(default_factory=list)
+    # The log time the machine entered each terminal state (the last such entry).
+    terminal_ns: dict[str, int] = field(default_factory=dict)
     stats: m.RecorderStats | None = None
     channel_counts: Counter[str] = field(default_factory=Counter)
     seq_problems: list[str] = field(default_factory=list)
@@ -109,7 +134,7 @@ def _is_magic_prefix(path: Path) -> bool:
     return len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head) and (bool(head) or path.name.endswith(".part"))
 
 
-def read_log(path: str | Path) -> JobLog:
+def read_log(path: str | Path, validate_crcs: bool = True) -> JobLog:
     """One streaming pass; BadInput (exit 2) when the file is missing or not MCAP."""
     p = Path(path)
     st = LogState(path=p)
@@ -120,7 +145,7 @@ def read_log(path: str | Path) -> JobLog:
         return log
     next_seq: dict[tuple[str, str], int] = {}
     last_cmd: int | None = None
-    for msg in iter_log(p, st):
+    for msg in iter_log(p, st, validate_crcs=validate_crcs):
         chan = (msg.topic, msg.type_name)
         log.channel_counts[msg.topic] += 1
         want = next_seq.get(chan, 0)
@@ -134,8 +159,13 @@ def read_log(path: str | Path) -> JobLog:
             log.first_ns = msg.log_time_ns
         if log.last_ns is None or msg.log_time_ns > log.last_ns:
             log.last_ns = msg.log_time_ns
+        if _RUNTIME_TOPIC in msg.topic:
+            _note_job_id(log, msg)
         if msg.type_name == "Command":
             last_cmd = _check_command(log, msg.data, last_cmd)
+            continue
+        if msg.type_name == "Operator":
+            _note_operator(log, msg)
             continue
         cls = _DECODED.get(msg.type_name)
         if cls is None:
@@ -149,9 +179,30 @@ def read_log(path: str | Path) -> JobLog:
             log.decode_problems.append(f"{msg.topic} #{msg.sequence}: {e.problem}")
             continue
         _keep(log, obj, msg.data)
+        if isinstance(obj, m.StateTransition) and obj.dest in TERMINAL:
+            log.terminal_ns[obj.dest] = msg.log_time_ns
     log.size_bytes = p.stat().st_size
     _fallback_cycle_records(log)
     return log
+
+
+_RUNTIME_TOPIC = "/runtime/"
+
+
+def _note_job_id(log: JobLog, msg: Any) -> None:
+    try:
+        log.runtime_job_ids[_job_of.decode(msg.data).job_id] += 1
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        log.decode_problems.append(f"{msg.topic} #{msg.sequence}: not a JSON message with a job id")
+
+
+def _note_operator(log: JobLog, msg: Any) -> None:
+    try:
+        req = m.decode(msg.data, m.Operator, where=msg.topic)
+    except BadInput as e:
+        log.decode_problems.append(f"{msg.topic} #{msg.sequence}: {e.problem}")
+        return
+    log.operator_requests.append((msg.log_time_ns, req.action, req.job_id))
 
 
 def _check_command(log: JobLog, data: bytes, last: int | None) -> int | None:
@@ -185,10 +236,12 @@ def _keep(log: JobLog, obj: m.Message, raw: bytes) -> None:
     elif isinstance(obj, m.Fault):
         log.faults.append(obj)
     elif isinstance(obj, m.JobEnd):
-        log.job_end = obj
+        log.job_ends.append(obj)
+        log.job_end = obj if log.job_end is None else log.job_end  # a second one is a problem, not the answer
     elif isinstance(obj, m.RecorderStats):
         log.stats = obj
     elif isinstance(obj, m.JobMetadata):
+        log.job_metadata_count += 1
         if log.job is None:
             log.job = obj
             log.job_keys = frozenset(msgspec.json.decode(raw))
@@ -319,6 +372,67 @@ def recorder_counts(log: JobLog) -> dict[str, Any] | None:
     return None
 
 
+def crc_problems(log: JobLog) -> list[str]:
+    problems = [f.describe() for f in log.state.crc_failures]
+    if log.state.unknown_channel_messages:
+        problems.append(f"{log.state.unknown_channel_messages} messages on channels defined in a damaged chunk "
+                        "could not be read")
+    return problems
+
+
+def job_problems(log: JobLog) -> list[str]:
+    """Does the log describe one job, told by its own runtime, with an end that agrees with it?"""
+    problems: list[str] = []
+    job = log.job
+    if log.job_metadata_count > 1:
+        problems.append(f"{log.job_metadata_count} JobMetadata records (a job has exactly one)")
+    if job is None:
+        return problems
+    others = {j: n for j, n in log.runtime_job_ids.items() if j != job.job_id}
+    if others:
+        listed = ", ".join(f"{j!r} ({n})" for j, n in sorted(others.items()))
+        problems.append(f"messages on the runtime's topics of another job than {job.job_id!r}: {listed}")
+    if len(log.job_ends) > 1:
+        outcomes = ", ".join(e.outcome for e in log.job_ends)
+        problems.append(f"{len(log.job_ends)} JobEnd records ({outcomes}): a job ends once")
+    end = log.job_end
+    if end is None:
+        return problems
+    last = log.transitions[-1].dest if log.transitions else None
+    want_state = {"done": "done", "aborted": "aborted", "faulted": "fault"}[end.outcome]
+    if last is not None and last in TERMINAL and last != want_state:
+        problems.append(f"the JobEnd says {end.outcome!r} but the machine ended in {last!r}")
+    if log.cycles and not log.state.crc_failures:
+        top = max(log.cycles)
+        if end.cycles != top:
+            problems.append(f"the JobEnd counts {end.cycles} cycles, the cycle records go to cycle {top}")
+        rec = log.cycles[top]
+        if end.final_max_error_mm is not None and abs(end.final_max_error_mm - rec.max_error_mm) > 1e-9:
+            problems.append(f"the JobEnd's final error {end.final_max_error_mm:.4g} mm is not the last cycle's "
+                            f"{rec.max_error_mm:.4g} mm")
+    aborts = [t for t, action, jid in log.operator_requests if action == "abort" and jid in ("", job.job_id)]
+    ended_ns = log.terminal_ns.get(want_state)
+    if end.outcome == "done" and aborts and (ended_ns is None or min(aborts) < ended_ns):
+        problems.append("the operator asked to abort before the job ended, but the JobEnd says 'done'")
+    if end.outcome == "aborted" and end.detail == "aborted by the operator" and not aborts:
+        problems.append("the JobEnd says the operator aborted the job, but no abort request is in the log")
+    if end.outcome == "faulted" and not any(f.node == "runtime" for f in log.faults):
+        problems.append("the JobEnd says 'faulted' but the runtime reported no fault")
+    return problems
+
+
+def recorder_problems(recorder: dict[str, Any] | None) -> list[str]:
+    if recorder is None:
+        return []
+    problems = []
+    if recorder["dropped"]:
+        problems.append(f"the recorder dropped {recorder['dropped']} of {recorder['received']} samples")
+    if recorder["received"] != recorder["written"] + recorder["dropped"]:
+        problems.append(f"the recorder's counts do not add up: received {recorder['received']} != written "
+                        f"{recorder['written']} + dropped {recorder['dropped']} ({recorder['source']})")
+    return problems
+
+
 # --- the summary -------------------------------------------------------------------------
 
 
@@ -391,13 +505,13 @@ def summarise(log: JobLog) -> dict[str, Any]:
     states = state_problems(log)
     envelope = envelope_problems(log, plan)
     recorder = recorder_counts(log)
-    problems = [*states, *envelope, *log.seq_problems, *log.decode_problems]
-    if recorder and recorder["dropped"]:
-        problems.append(f"the recorder dropped {recorder['dropped']} of {recorder['received']} samples")
+    crc = crc_problems(log)
+    jobp = job_problems(log)
+    problems = [*crc, *states, *envelope, *log.seq_problems, *log.decode_problems, *jobp, *recorder_problems(recorder)]
     if plan_problem and log.job is not None:
         problems.append(f"plan: {plan_problem}")
     if log.state.complete and not log.state.truncated and log.job is not None and log.job_end is None:
-        problems.append("the file was closed but the job's end is not in it (the recorder stopped first)")
+        problems.append(NO_JOB_END)
     forming = [log.cycles[k] for k in log.whole_cycles]
     initial = log.cycles.get(0)
     final = log.job_end.final_max_error_mm if log.job_end and log.job_end.final_max_error_mm is not None else (
@@ -413,7 +527,12 @@ def summarise(log: JobLog) -> dict[str, Any]:
             "adapt": getattr(job, "adapt", None) if "adapt" in log.job_keys else None,
         },
         "plan": _plan_dict(plan),
-        "complete": bool(log.state.complete and not log.state.truncated and log.job_end is not None),
+        # A damaged chunk is never part of a whole log, whatever else the file says.
+        "complete": bool(log.state.complete and not log.state.truncated and log.job_end is not None and not crc),
+        "crc_ok": not crc,
+        "crc_failures": [{"record": f.record, "offset": f.offset, "start_ns": f.start_ns, "end_ns": f.end_ns,
+                          "name": f.name, "detail": f.detail} for f in log.state.crc_failures],
+        "job_problems": jobp,
         "truncated": bool(log.state.truncated),
         "truncation": _truncation(log),
         "outcome": log.job_end.outcome if log.job_end else None,
@@ -459,8 +578,8 @@ def _rls_row(u: m.RlsUpdate) -> dict[str, Any]:
     }
 
 
-def audit(path: str | Path) -> tuple[dict[str, Any], JobLog]:
-    log = read_log(path)
+def audit(path: str | Path, validate_crcs: bool = True) -> tuple[dict[str, Any], JobLog]:
+    log = read_log(path, validate_crcs=validate_crcs)
     return summarise(log), log
 
 
@@ -473,7 +592,9 @@ def _fmt(v: float | None, spec: str = ".2f") -> str:
 
 def verdict(s: dict[str, Any]) -> str:
     """One line: is the log whole, and did the job keep the rules."""
-    if s["truncated"]:
+    if not s.get("crc_ok", True):
+        head = f"DAMAGED ({len(s['crc_failures'])} record{'s' if len(s['crc_failures']) != 1 else ''} fail their CRC)"
+    elif s["truncated"]:
         t = s["truncation"] or {}
         whole = t.get("whole_cycles") or []
         head = f"TRUNCATED ({len(whole)} whole cycle{'s' if len(whole) != 1 else ''}; lost: {t.get('lost', '?')})"
@@ -535,10 +656,15 @@ def format_text(s: dict[str, Any]) -> str:
          "every applied toolpath inside the envelope" if s["cycles"] else "no toolpath was applied"),
         ("sequence", f"no gaps on {len(s['channels'])} channels" if not s["sequence_gaps"]
          else "; ".join(s["sequence_gaps"][:5])),
+        ("crc", "every chunk and attachment matches its CRC" if s["crc_ok"] else
+         f"{len(s['crc_failures'])} damaged: their content is not used"),
+        ("job", "one job, one end, and the end agrees with the log" if not s["job_problems"]
+         else "; ".join(s["job_problems"])),
     ]
     for name, text in checks:
         add(f"  {name:<9} {text}")
-    others = [p for p in s["problems"] if p not in s["state_problems"] + s["envelope_problems"] + s["sequence_gaps"]]
+    shown = s["state_problems"] + s["envelope_problems"] + s["sequence_gaps"] + s["job_problems"]
+    others = [p for p in s["problems"] if p not in shown]
     for p in others:
         add(f"  problem   {p}")
     return "\n".join(lines) + "\n"

@@ -81,6 +81,14 @@ class BusConfig:
         return cls(mode="client", connect=[endpoint or default_endpoint()], **kw)
 
     @classmethod
+    def given(cls, endpoint: str | None, path: str | Path | None, role: str = "client") -> BusConfig:
+        """What a process's `--bus ENDPOINT` / `--bus-config FILE` say; the file wins (its
+        endpoint, credentials and rules are the cell's, and nothing of it is dropped)."""
+        if path:
+            return cls.from_file(path, role=role)
+        return cls.router(endpoint) if role == "router" else cls.client(endpoint)
+
+    @classmethod
     def from_file(cls, path: str | Path, role: str = "client") -> BusConfig:
         """A cell config file (JSON5): {router: "tcp/host:port", listen, lease_ms, connect_timeout_ms,
         zenoh: {...}, zenoh_router: {...}, zenoh_client: {...}}; relative certificate paths are
@@ -89,7 +97,11 @@ class BusConfig:
 
         p = Path(path)
         try:
-            raw = json5.loads(p.read_text())
+            text = p.read_text()
+            try:  # the launcher writes plain JSON: parse it fast; a person's file is JSON5
+                raw = json.loads(text)
+            except ValueError:
+                raw = json5.loads(text)
         except FileNotFoundError:
             raise BadInput(str(p), "bus config file not found") from None
         except ValueError as e:
@@ -150,6 +162,7 @@ class BusConfig:
                 raise BadInput(f"{where}: {key}", "expected an object of zenoh settings (JSON5 paths -> values)")
             for path, value in part.items():
                 extra[path] = _resolve_file(value, path, base_dir)
+        _check_honoured(extra, listen if role == "router" else [router], where)
         common = dict(
             lease_ms=raw.get("lease_ms", 1000),
             connect_timeout_ms=raw.get("connect_timeout_ms", 3000),
@@ -193,6 +206,19 @@ class BusConfig:
                 name = f"zenoh.{key}" if key in self.zenoh else key
                 raise BadInput(f"{where}: {name}", f"zenoh refused {value!r}: {first}") from None
         return c
+
+
+def _check_honoured(extra: dict[str, Any], endpoints: list[str], where: str) -> None:
+    """Settings the endpoints would silently ignore are bad input, never a quiet downgrade: TLS
+    settings on a tcp/ endpoint, a user without a password."""
+    tls = sorted(k for k in extra if k.startswith("transport/link/tls/"))
+    plain = [ep for ep in endpoints if not ep.startswith(("tls/", "quic/"))]
+    if tls and plain:
+        raise BadInput(f"{where}: zenoh.{tls[0]}", f"TLS is configured but {plain[0]!r} is not a tls/ endpoint: "
+                       "it would run without TLS")
+    auth = "transport/auth/usrpwd/"
+    if (auth + "user" in extra) != (auth + "password" in extra):
+        raise BadInput(f"{where}: zenoh.{auth}user", "a user needs a password and a password a user")
 
 
 # Zenoh settings whose value is a file (certificates, keys, password dictionaries).
@@ -387,33 +413,40 @@ class Bus:
         key = topics.command_key(self.cell_id, node)
         if timeout_s is None:
             timeout_s = max(0.001, (cmd.deadline_ns - time.time_ns()) / 1e9)
-        done = threading.Event()
+        finished = threading.Event()
         replies: list[zenoh.Reply] = []
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            replies.append(reply)
-            done.set()
-
+        # Every reply, unconsolidated, and the wait lasts until the query ends (every queryable on
+        # the key has answered or the timeout passed): a second responder on a command key is an
+        # impostor or a misconfiguration, never something to pick from (zenoh's default
+        # consolidation would keep whichever reply came last).
         self.session.get(
             key,
-            zenoh.handlers.Callback(on_reply, done.set),
+            zenoh.handlers.Callback(replies.append, finished.set),
             payload=m.encode(cmd),
             attachment=b"Command",
             encoding=JSON,
             timeout=timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
         t0 = time.monotonic()
         limit = t0 + timeout_s + 1.0  # zenoh ends the query at timeout_s; this is a backstop
-        while not done.wait(0.02 if cancel is not None else 0.25):
+        while not finished.wait(0.02 if cancel is not None else 0.25):
             if cancel is not None and cancel.is_set():
                 raise BusError(f"gave up waiting for {node} to {cmd.action!r}: cancelled")
             if time.monotonic() > limit:
                 break
-        errors: list[str] = []
-        for reply in list(replies):
-            if reply.ok is None:
-                errors.append(reply.err.payload.to_bytes().decode(errors="replace"))
-                continue
+        got = list(replies)
+        answers = [r for r in got if r.ok is not None]
+        if len(answers) > 1:
+            who = ", ".join(_replier(r) for r in answers)
+            raise BusError(f"{len(answers)} replies from {node} to {cmd.action!r} (responders {who}): "
+                           f"more than one process answers on {key}")
+        errors = [r.err.payload.to_bytes().decode(errors="replace") for r in got if r.ok is None]
+        if answers:
+            reply = answers[0]
+            if str(reply.ok.key_expr) != key:
+                raise BadInput(f"reply from {node}", f"answers on {reply.ok.key_expr}, asked on {key}")
             rep = m.decode(reply.ok.payload.to_bytes(), m.Reply, where=f"reply from {node}")
             if rep.job_id != cmd.job_id or rep.seq != cmd.seq:
                 raise BadInput(f"reply from {node}", f"answers job {rep.job_id} #{rep.seq}, asked {cmd.job_id} #{cmd.seq}")
@@ -529,6 +562,12 @@ class LivenessWatch:
     def wait(self, predicate: Callable[[set[str]], bool], timeout_s: float) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: predicate(self.alive), timeout=timeout_s)
+
+
+def _replier(reply: zenoh.Reply) -> str:
+    """Who answered: the zenoh session id of the replying process (the router knows its identity)."""
+    rid = getattr(reply, "replier_id", None)
+    return f"session {rid}" if rid is not None else "an unidentified session"
 
 
 def _close_all() -> None:

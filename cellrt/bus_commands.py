@@ -12,11 +12,20 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cell-id", default="cell1", help="the cell's id on the bus (default cell1)")
 
 
-def bus_config(args: argparse.Namespace, role: str = "client"):
+def bus_config(args: argparse.Namespace, role: str = "client", node: str | None = None):
+    """--bus-config FILE; else, for a node of a cell this user's launcher runs (the cell id, and
+    --bus when given, say which), that node's credentials from the cell's runtime directory; else
+    a plain session on --bus (a router started without a config admits anyone)."""
     from cellrt.bus import BusConfig
 
     if getattr(args, "bus_config", None):
         return BusConfig.from_file(args.bus_config, role=role)
+    if node is not None and role != "router":
+        from cellrt import authority
+
+        found = authority.find_config(node, args.cell_id, args.bus or None)
+        if found is not None:
+            return BusConfig.from_file(found)
     return BusConfig.router(args.bus) if role == "router" else BusConfig.client(args.bus)
 
 
@@ -29,6 +38,8 @@ def register(sub) -> None:
     add_bus_args(p)
     p.add_argument("--out", metavar="FILE", help="the MCAP file (default logs/<cell-id>-<time>.mcap)")
     p.add_argument("--flush-period", type=float, default=0.5, metavar="S", help="close a chunk at least this often")
+    p.add_argument("--twin", metavar="FILE", help="attach this twin file to the log (when the job's metadata names its hash)")
+    p.add_argument("--job-id", default="", metavar="ID", help="only this job's metadata becomes the log's job record")
     p.set_defaults(handler="cellrt.bus_commands:record_main")
 
 
@@ -54,10 +65,10 @@ def record_main(args: argparse.Namespace) -> int:
     from cellrt.recorder import Recorder, default_log_path
 
     out = Path(args.out) if args.out else default_log_path(args.cell_id)
-    bus = Bus(bus_config(args), args.cell_id, "recorder")
+    bus = Bus(bus_config(args, node="recorder"), args.cell_id, "recorder")
     with terminate_on_signals() as stop:
         try:
-            rec = Recorder(bus, out, flush_period_s=args.flush_period)
+            rec = Recorder(bus, out, flush_period_s=args.flush_period, twin=args.twin, job_id=args.job_id)
         except FileExistsError:
             raise BadInput(f"--out {out}", "a file of that name exists: a log is never written over") from None
         except OSError as e:

@@ -21,7 +21,7 @@ from cellrt import lifeline, logtarget
 from cellrt import plan as planlib
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import BadInput, CellrtError
-from cellrt.launch import ProcessGroup, free_endpoint
+from cellrt.launch import ProcessGroup
 from cellrt.recorder import default_log_path, job_identity
 from cellrt.topics import DRIVERS
 
@@ -41,6 +41,8 @@ class DryRunOptions:
     devices: str = "fake"  # fake backends, or "protocol": real drivers against the protocol-level fakes
     resume_log: str | None = None  # continue the interrupted job of this log
     accept_mismatch: bool = False  # resume even if the re-sync finds the strip elsewhere
+    accept_integrity_problems: bool = False  # resume from a log that fails the audit's checks
+    bus_config: str | None = None  # a cell file (TLS, mTLS, ACL); default: a loopback bus with fresh credentials
 
 
 @dataclass
@@ -64,7 +66,7 @@ def prepare(opts: DryRunOptions) -> Prepared:
     if opts.resume_log:
         from cellrt import resume
 
-        point = resume.read(opts.resume_log)
+        point = resume.read(opts.resume_log, opts.accept_integrity_problems)
         job = point.job
         # The plan the job ran with, from the log (never re-read from a file that may have changed).
         plan = planlib.loads(job.plan_toml, f"{opts.resume_log}: plan")
@@ -158,30 +160,35 @@ def _run_job(opts: DryRunOptions):
     strip = Path(point.options["strip_state"]) if point is not None and point.options.get("strip_state") else (
         log_path.with_name(log_path.name.removesuffix(".mcap") + ".strip.npz"))
     options = {"devices": opts.devices, "seed": prep.seed, "speed": opts.speed, "strip_state": str(strip)}
-    endpoint = opts.endpoint or free_endpoint()
     cell_id = plan.job.cell_id
+    from cellrt.cellbus import CellBus
+
+    cell_bus = CellBus.open(cell_id, opts.endpoint, opts.bus_config)
+    endpoint = cell_bus.connect_endpoint
     say = (lambda line: None) if opts.quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
     child_logs = Path(tempfile.mkdtemp(prefix="cellrt-dry-run-"))
     result = None
-    with ProcessGroup(child_logs) as group:
+    with cell_bus, ProcessGroup(child_logs) as group:
         try:
-            start_router(group, endpoint)
-            recorder = group.start_cellrt("recorder", "record", "--bus", endpoint, "--cell-id", cell_id, "--out", str(log_path))
+            start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
+            recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
+                                          "--out", str(log_path), *recorder_job_args(plan, job_id))
             cell_text = ""
             if opts.devices == "protocol":
                 from fakes.protocol_cell import ProtocolCellConfig
                 from fakes.protocol_cell import start as start_protocol
 
                 pcell = start_protocol(group, ProtocolCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                                                 work_dir=child_logs, state_file=strip, job_id=job_id))
+                                                                 work_dir=child_logs, state_file=strip, job_id=job_id,
+                                                                 cell_bus=cell_bus))
                 cell_text = pcell.cell_file.read_text()
             else:
                 start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, job_id))
-            wait_recorder(group, recorder, endpoint, cell_id)
+                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, job_id, cell_bus))
+            wait_recorder(group, recorder, cell_bus.config("launcher"), cell_id)
             say(f"{opts.devices} cell up on {endpoint}; recording to {log_path}")
             result = drive(
-                endpoint, cell_id, say,
+                cell_bus.config("runtime"), cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
                                     options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text),
                 f", seed {prep.seed}",
@@ -198,10 +205,16 @@ def _run_job(opts: DryRunOptions):
     return (0 if result.outcome == "done" else 1), result, log_path, wall
 
 
-def drive(endpoint: str, cell_id: str, say, make_runtime, detail: str = ""):
+def recorder_job_args(plan: planlib.Plan, job_id: str) -> list[str]:
+    """What the recorder learns from its launcher, never from the bus: the job it records and the
+    twin file to attach (docs/security.md)."""
+    return ["--job-id", job_id, "--twin", str(plan.twin_path)]
+
+
+def drive(config: BusConfig, cell_id: str, say, make_runtime, detail: str = ""):
     """Join the bus as the runtime, run the job; Ctrl-C still ends in a safe stop and a closed log."""
 
-    with Bus(BusConfig.client(endpoint), cell_id, "runtime") as bus:
+    with Bus(config, cell_id, "runtime") as bus:
         rt = make_runtime(bus)
         say(f"job {rt.job_id}: {rt.plan.job.name}, adaptation {'on' if rt.adapt else 'off'}{detail}")
         try:
@@ -213,11 +226,11 @@ def drive(endpoint: str, cell_id: str, say, make_runtime, detail: str = ""):
     return result
 
 
-def wait_recorder(group: ProcessGroup, recorder, endpoint: str, cell_id: str, timeout_s: float = 30.0) -> None:  # noqa: ANN001
+def wait_recorder(group: ProcessGroup, recorder, config: BusConfig, cell_id: str, timeout_s: float = 30.0) -> None:  # noqa: ANN001
     """The recorder on the bus (it holds its token only once it records) before the runtime publishes
     anything: the job's metadata comes first and must not go past a recorder still starting."""
     deadline = time.monotonic() + timeout_s
-    with Bus(BusConfig.client(endpoint), cell_id, "launcher") as bus:
+    with Bus(config, cell_id, "launcher") as bus:
         while bus.wait_for({"recorder"}, 0.5):
             if recorder.proc.poll() is not None:
                 raise CellrtError(f"the recorder exited ({recorder.proc.returncode}): {group.tail(recorder, 3)}")

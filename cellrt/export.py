@@ -342,31 +342,10 @@ def _scene(cell: str, entities: list[dict[str, Any]]) -> FoxgloveMessage:
                            json.dumps({"deletions": [], "entities": entities}).encode())
 
 
-# --- the twin file, attached to the log ------------------------------------------------------
+# --- the twin file, attached to the log by the recorder (from the file its launcher named) ----
 
 TWIN_ATTACHMENT = "twin.npz"
 TWIN_ATTACH_MAX_BYTES = 5 * 1024 * 1024
-
-
-def attach_twin(sink: Any, job_payload: bytes) -> bool:
-    """Attach the job's twin file (JobMetadata.twin_path) to the log if it exists and is < 5 MB."""
-    import logging
-
-    job = m.decode(job_payload, m.JobMetadata, where="JobMetadata")
-    path = Path(job.twin_path) if job.twin_path else None
-    if path is None or not path.is_file():
-        logging.getLogger("cellrt.recorder").info("twin file %r not found here: not attached", job.twin_path)
-        return False
-    size = path.stat().st_size
-    if size >= TWIN_ATTACH_MAX_BYTES:
-        logging.getLogger("cellrt.recorder").info("twin file %s is %d bytes: not attached", path, size)
-        return False
-    data = path.read_bytes()
-    # The writer puts an attachment straight into the file, ahead of the open chunk: close that chunk
-    # first, so the job's first messages are on disk before the ~1 MB of twin.
-    sink.maybe_flush(force=True)
-    sink.add_attachment(TWIN_ATTACHMENT, data, "application/x-npz")
-    return True
 
 
 # --- the live bridge ------------------------------------------------------------------------
@@ -411,13 +390,15 @@ def live(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise BadInput("--port", f"{args.port} is not a port number")
+    config = bus_config(args, node="viewer")
+    config.to_zenoh("live")  # a config it cannot honour is bad input before anything is served
     bridge = LiveBridge(foxglove)
     try:
         server = foxglove.start_server(name=f"cellrt {args.cell_id}", host=args.host, port=args.port)
     except Exception as e:  # the SDK raises its own error types (address in use, bad host)
         raise CellrtError(f"cannot serve on {args.host}:{args.port}: {e}") from None
     try:
-        with terminate_on_signals() as stop, Bus(bus_config(args), args.cell_id, "live") as bus:
+        with terminate_on_signals() as stop, Bus(config, args.cell_id, "live") as bus:
             bus.subscribe_raw(topics.cell_root(args.cell_id), bridge.on_sample)
             sys.stderr.write(f"cellrt live: serving cell {args.cell_id} on ws://{args.host}:{server.port} "
                              "(open it in Foxglove: Open connection > Foxglove WebSocket)\n")

@@ -19,6 +19,7 @@ def register(sub) -> None:
     p.add_argument("--devices", choices=["fake", "protocol"], default="fake",
                    help="fake backends, or the real drivers against protocol-level fake controllers")
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(handler="cellrt.job_commands:dry_run_main")
 
@@ -27,7 +28,10 @@ def register(sub) -> None:
     p.add_argument("--log", dest="new_log", metavar="FILE", help="the new log (default <job>-resumed-<time>.mcap)")
     p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
     p.add_argument("--accept-mismatch", action="store_true", help="continue even if the re-sync finds the strip elsewhere")
+    p.add_argument("--accept-integrity-problems", action="store_true",
+                   help="resume even from a log that fails `cellrt audit`'s checks (damaged, forged, inconsistent)")
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(handler="cellrt.job_commands:resume_main")
 
@@ -65,6 +69,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
             endpoint=args.bus,
             quiet=args.quiet,
             devices=args.devices,
+            bus_config=args.bus_config,
         )
     )
 
@@ -74,8 +79,9 @@ def resume_main(args: argparse.Namespace) -> int:
 
     return dry_run(
         DryRunOptions(
-            plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet,
+            plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet, bus_config=args.bus_config,
             resume_log=args.log, accept_mismatch=args.accept_mismatch,
+            accept_integrity_problems=args.accept_integrity_problems,
         )
     )
 
@@ -87,8 +93,8 @@ def fake_cell_main(args: argparse.Namespace) -> int:
     from cellrt.bus import default_endpoint
     from fakes.cell import up
 
-    return up(args.bus or default_endpoint(), args.cell_id, args.plan, args.seed, args.speed,
-              Path(tempfile.mkdtemp(prefix="cellrt-fake-")))
+    return up(None if args.bus_config else (args.bus or default_endpoint()), args.cell_id, args.plan, args.seed,
+              args.speed, Path(tempfile.mkdtemp(prefix="cellrt-fake-")), bus_config=args.bus_config)
 
 
 def ctl_main(args: argparse.Namespace) -> int:
@@ -100,7 +106,9 @@ def ctl_main(args: argparse.Namespace) -> int:
     from cellrt.bus import Bus
     from cellrt.bus_commands import bus_config
 
-    with Bus(bus_config(args), args.cell_id, topics.OPERATOR) as bus:
+    # The operator's identity: --bus-config, else the running cell's own credentials (found in this
+    # user's runtime directory: docs/security.md), else a plain session (a router without auth).
+    with Bus(bus_config(args, node=topics.OPERATOR), args.cell_id, topics.OPERATOR) as bus:
         if topics.RUNTIME not in bus.alive_nodes():
             sys.stderr.write(f"cellrt ctl: no job is running on cell {args.cell_id}\n")
             return 1

@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from cellrt import lifeline
 from cellrt.errors import CellrtError
@@ -166,9 +167,10 @@ def _stop_all() -> None:
         g.stop(grace_s=2.0)
 
 
-def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 10.0) -> None:
-    """Start the cell's bus router (`cellrt router`) in `group` and wait until it listens."""
-    group.start_cellrt("router", "router", "--bus", endpoint)
+def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 30.0, cell_bus: Any = None) -> None:
+    """Start the cell's bus router (`cellrt router`) in `group` and wait until it listens; with a
+    `cellrt.cellbus.CellBus`, as its config says (credentials and rules, or the cell file)."""
+    group.start_cellrt("router", "router", *(cell_bus.args("router") if cell_bus is not None else ["--bus", endpoint]))
     if wait_listening(*endpoint_address(endpoint), timeout_s, gone=lambda: bool(group.dead()), poll_s=0.05):
         return
     dead = group.dead()

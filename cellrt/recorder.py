@@ -17,7 +17,14 @@
   (cellrt.bus refuses it at the edge and counts it).
 - Job metadata (software version, plan, cell file, twin hash) and one record per
   completed cycle are also written as MCAP metadata records; the plan and cell
-  file are attached.
+  file are attached, from the bytes the runtime published.
+- No path read from the bus is ever opened: the twin file is attached only when the
+  launcher named it on the recorder's command line (`--twin`), read before the bus is
+  joined, and only if its hash is the one the job's metadata names. With `--job-id`, only
+  that job's metadata becomes the log's job record (another job's are written as the
+  bytes they were, and that is all).
+- The log is created 0600 (its directory 0700 when the recorder makes it): a log holds
+  the plan, the cell file and the twin.
 - The recorder holds its own liveliness token, so a job can refuse to move
   without it, and the token means "writing": when the writer fails (disk full, an
   I/O error, memory) the token is withdrawn and a Fault says why. After each of the
@@ -49,6 +56,7 @@ from cellrt.bus import Bus, Received
 log = logging.getLogger("cellrt.recorder")
 
 PART_SUFFIX = ".part"
+LOG_FILE_MODE = 0o600
 _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description": "a payload of unknown type"})
 
 
@@ -65,14 +73,19 @@ class McapSink:
 
     def __init__(self, path: str | Path, chunk_size: int = 64 * 1024, flush_period_s: float = 0.5) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         self.part = part_path(self.path)
-        # One job, one log: never write over a log (finished or cut off). "x" creates exclusively, so two
-        # recorders given one name cannot share the file either.
+        # One job, one log: never write over a log (finished or cut off). O_EXCL creates exclusively, so two
+        # recorders given one name cannot share the file either; 0600 from the first byte (not chmod
+        # afterwards): the log holds the plan, cell file and twin.
         if self.path.exists() or self.path.is_symlink():
             raise FileExistsError(errno.EEXIST, "a log of that name exists", str(self.path))
-        self._file = open(self.part, "xb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        fd = os.open(self.part, os.O_WRONLY | os.O_CREAT | os.O_EXCL, LOG_FILE_MODE)
+        self._file = os.fdopen(fd, "wb")
+        # Data-section CRC on: the metadata records (job, cycles, the recorder's counts) have no CRC
+        # of their own, and a closed log must prove every byte of them (cellrt/logread.py).
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._writer.start(profile="", library=f"cellrt {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
@@ -192,8 +205,14 @@ class Recorder:
         chunk_size: int = 64 * 1024,
         flush_period_s: float = 0.5,
         stats_period_s: float = 1.0,
+        twin: str | Path | None = None,
+        job_id: str = "",
     ) -> None:
         self.bus = bus
+        self.job_id = job_id
+        self._job_seen = False
+        # Read now, before the bus is joined: nothing that arrives later can choose what is attached.
+        self._twin = _read_twin(Path(twin)) if twin else None
         self.sink = McapSink(path, chunk_size=chunk_size, flush_period_s=flush_period_s)
         self.counts = RecorderCounts()
         self._queue: queue.Queue[Received | None] = queue.Queue(maxsize=queue_max)
@@ -257,6 +276,14 @@ class Recorder:
             job = _decoded(r, m.JobMetadata)
             if job is None:
                 return
+            if self.job_id and job.job_id != self.job_id:
+                log.error("JobMetadata of job %r on %s: this recorder records job %r; kept as bytes only",
+                          job.job_id, r.key, self.job_id)
+                return
+            if self._job_seen:
+                log.error("a second JobMetadata (job %r) on %s: kept as bytes only", job.job_id, r.key)
+                return
+            self._job_seen = True
             # mcap writes metadata straight to the file, ahead of the chunk still open: close that
             # chunk first so the file order is the order things happened.
             self.sink.maybe_flush(force=True)
@@ -278,6 +305,7 @@ class Recorder:
                 self.sink.add_attachment("plan.toml", job.plan_toml.encode(), "application/toml")
             if job.cell_file:
                 self.sink.add_attachment("cell.toml", job.cell_file.encode(), "application/toml")
+            self._attach_twin(job)
         elif r.type_name == "CycleRecord":
             rec = _decoded(r, m.CycleRecord)
             if rec is None:
@@ -348,8 +376,6 @@ class Recorder:
             if mapper is None:
                 mapper = self._fox_mapper = export.FoxgloveMapper()
             type_name = r.type_name
-            if type_name == "JobMetadata" and not getattr(self, "_twin_attached", False):
-                self._twin_attached = export.attach_twin(self.sink, r.payload)
             for fm in mapper.map(r.key, type_name, r.payload, r.recv_ns):
                 if fm.schema_name not in self.sink._schemas:
                     self.sink._schemas[fm.schema_name] = self.sink._writer.register_schema(
@@ -361,6 +387,21 @@ class Recorder:
             raise
         except Exception as e:  # a view of the data must never cost the data itself
             log.warning("foxglove extras for %s failed: %s", r.key, e)
+
+    def _attach_twin(self, job: m.JobMetadata) -> None:
+        if self._twin is None:
+            return
+        data, content_hash = self._twin
+        if job.twin_hash != content_hash:
+            log.error("the job's twin (hash %s) is not the twin this recorder was given (%s): not attached",
+                      job.twin_hash[:12], content_hash[:12])
+            return
+        from cellrt.export import TWIN_ATTACHMENT
+
+        # The writer puts an attachment straight into the file, ahead of the open chunk: close that
+        # chunk first, so the job's first messages are on disk before the ~1 MB of twin.
+        self.sink.maybe_flush(force=True)
+        self.sink.add_attachment(TWIN_ATTACHMENT, data, "application/x-npz")
 
     def _type_of(self, key: str) -> str:
         cls = topics.type_for_key(key)
@@ -401,6 +442,20 @@ class Recorder:
                              "oversize": str(oversize)}
         )
         return self.sink.close()
+
+
+def _read_twin(path: Path) -> tuple[bytes, str] | None:
+    """The twin file's bytes and content hash, or None when it is too large to attach (the log then
+    names it by hash only). A twin that does not load is the launcher's bad input."""
+    from cellrt.export import TWIN_ATTACH_MAX_BYTES
+    from cellrt.twin import twinfile
+
+    content_hash = twinfile.file_hash(path)
+    data = path.read_bytes()
+    if len(data) >= TWIN_ATTACH_MAX_BYTES:
+        log.info("twin file %s is %d bytes: not attached", path, len(data))
+        return None
+    return data, content_hash
 
 
 def _decoded(r: Received, cls: type[m.Message]) -> Any:

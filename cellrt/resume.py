@@ -9,6 +9,11 @@ transitions), and the last command sequence number (drivers refuse stale ones).
 A cycle counts as completed when its CycleRecord is in the log; the recorder
 flushes that record to disk before the next motion, so a crash loses at most
 the cycle in progress.
+
+Only a log that passes `cellrt audit`'s checks is resumed (CRCs, one job told by its
+own runtime, an end that agrees with the log, ...): a damaged or forged log could make
+a finished job look interrupted, or carry another plan's envelope, and the arm would
+move on it. `accept_integrity_problems` overrides this (the operator has looked).
 """
 
 from __future__ import annotations
@@ -52,7 +57,21 @@ class ResumePoint:
         return self.cycles[-1].cycle
 
 
-def read(path: str | Path) -> ResumePoint:
+def check_integrity(path: str | Path) -> None:
+    """BadInput (exit 2) naming the first problem when the log fails the audit's checks."""
+    from cellrt import audit
+
+    summary, _ = audit.audit(path)
+    problems = [p for p in summary["problems"] if p != audit.NO_JOB_END]
+    if problems:
+        more = f" (and {len(problems) - 1} more: `cellrt audit {path}`)" if len(problems) > 1 else ""
+        raise BadInput(str(path), f"the log fails its integrity checks, not resuming: {problems[0]}{more}; "
+                       "--accept-integrity-problems resumes anyway")
+
+
+def read(path: str | Path, accept_integrity_problems: bool = False) -> ResumePoint:
+    if not accept_integrity_problems:
+        check_integrity(path)
     st = LogState(path=Path(path))
     job: m.JobMetadata | None = None
     cycles: dict[int, m.CycleRecord] = {}

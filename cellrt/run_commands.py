@@ -27,14 +27,16 @@ def register(sub) -> None:
     p.add_argument("--cell", required=True, metavar="FILE", help="the cell file (plans/cell.toml)")
     p.add_argument("--log", metavar="FILE", help="the MCAP log (default logs/<job>-<time>.mcap)")
     p.add_argument("--no-adapt", action="store_true", help="keep B fixed (no RLS update)")
-    p.add_argument("--bus", metavar="ENDPOINT", help="a running router to use (default: start one on a free loopback port)")
+    p.add_argument("--bus", metavar="ENDPOINT", help="a running router to use (default: start one on a free loopback port, "
+                   "with fresh credentials)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(handler="cellrt.run_commands:run_main")
 
 
 def run_main(args: argparse.Namespace) -> int:
     return run(args.plan, args.cell, log=args.log, adapt=False if args.no_adapt else None, endpoint=args.bus,
-               quiet=args.quiet)
+               quiet=args.quiet, bus_config=args.bus_config)
 
 
 def _check_cell(plan, cell) -> None:  # noqa: ANN001 - cellrt.plan.Plan, drivers.cellfile.CellFile
@@ -46,12 +48,12 @@ def _check_cell(plan, cell) -> None:  # noqa: ANN001 - cellrt.plan.Plan, drivers
                        f"[{a.z_min_mm}, {a.z_max_mm}] mm in {cell.path}: the arm would refuse what the planner makes")
 
 
-def _wait_for_drivers(group, endpoint: str, cell_id: str, timeout_s: float) -> None:  # noqa: ANN001
+def _wait_for_drivers(group, cell_bus, cell_id: str, timeout_s: float) -> None:  # noqa: ANN001
     """Every driver alive on the bus, or the first one that exited, with its own reason."""
     from cellrt import topics
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus import Bus
 
-    with Bus(BusConfig.client(endpoint), cell_id, "launcher") as bus:
+    with Bus(cell_bus.config("launcher"), cell_id, "launcher") as bus:
         deadline = time.monotonic() + timeout_s
         while True:
             for child in group.dead():
@@ -76,16 +78,17 @@ def _reason(group, child) -> str:  # noqa: ANN001
 
 
 def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
-        quiet: bool = False) -> int:
+        quiet: bool = False, bus_config: str | None = None) -> int:
     from cellrt import lifeline
 
     with lifeline.interrupt_on_signals():  # SIGTERM/SIGHUP from a service manager: as Ctrl-C
-        return _run(plan_path, cell_path, log, adapt, endpoint, quiet)
+        return _run(plan_path, cell_path, log, adapt, endpoint, quiet, bus_config)
 
 
 def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
-         quiet: bool) -> int:
+         quiet: bool, bus_config: str | None = None) -> int:
     from cellrt import logtarget, topics
+    from cellrt.cellbus import CellBus
     from cellrt.dryrun import (
         DryRunOptions,
         _size,
@@ -93,9 +96,10 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
         check_recorder,
         drive,
         prepare,
+        recorder_job_args,
         stop_cell,
     )
-    from cellrt.launch import ProcessGroup, free_endpoint, start_router
+    from cellrt.launch import ProcessGroup, start_router
     from cellrt.recorder import job_identity
     from cellrt.runtime import Runtime
     from drivers import cellfile
@@ -114,21 +118,24 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
                     cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
     result = None
-    with ProcessGroup(child_logs) as group:
+    bus_file = bus_config or cell.bus_config
+    joined = endpoint is not None and bus_file is None
+    cell_bus = CellBus.join(cell_id, endpoint) if joined else CellBus.open(cell_id, endpoint, bus_file)
+    with cell_bus, ProcessGroup(child_logs) as group:
         try:
-            if endpoint is None:
-                endpoint = free_endpoint()
-                start_router(group, endpoint)
-            recorder = group.start_cellrt("recorder", "record", "--bus", endpoint, "--cell-id", cell_id, "--out", str(log_path))
+            if not joined:
+                start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
+            recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
+                                          "--out", str(log_path), *recorder_job_args(plan, job_id))
             for node in topics.DRIVERS:
-                group.start(node, ["-m", "drivers.run", node, "--bus", endpoint, "--cell", str(cell_path),
+                group.start(node, ["-m", "drivers.run", node, *cell_bus.args(node), "--cell", str(cell_path),
                                    "--cell-id", cell_id])
             say(f"preflight: connecting to the arm at {cell.arm.host}, the gripper at {cell.gripper_host}, "
                 f"the Vicon at {cell.vicon.host}")
-            _wait_for_drivers(group, endpoint, cell_id, connect_s + 15.0)
+            _wait_for_drivers(group, cell_bus, cell_id, connect_s + 15.0)
             say(f"devices connected; recording to {log_path}")
             result = drive(
-                endpoint, cell_id, say,
+                cell_bus.config("runtime"), cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say, job_id=job_id,
                                     cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)}),
             )

@@ -189,6 +189,11 @@ class Runtime(CycleModel):
             self._raise_fault(f"{node} vanished from the bus", from_machine=False)
 
     def _on_device_fault(self, msg: m.Fault, key: str) -> None:
+        # Only the node itself may publish on its fault key (the access rules); a fault that names
+        # another job is that job's (one left armed elsewhere), not a doubt about this one.
+        if msg.job_id not in ("", self.job_id):
+            log.warning("ignored a fault of job %r on %s", msg.job_id, key)
+            return
         if msg.severity == "fault" and self.state not in ("idle", "done", "fault", "aborted"):
             self._raise_fault(f"{msg.node} reported {msg.cause}: {msg.detail}", from_machine=False)
 

@@ -40,6 +40,9 @@ class _S(Struct, forbid_unknown_fields=True, kw_only=True):
 class CellSection(_S, kw_only=True):
     id: Annotated[str, Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")] = "cell1"
     description: str = ""
+    # The cell's bus config (JSON5: TLS, mTLS, access control; docs/security.md), relative to this
+    # file; empty: the default one-host bus with credentials made at launch.
+    bus_config: str = ""
 
 
 class ToolpathFrame(_S, kw_only=True):
@@ -151,6 +154,14 @@ class CellFile(_S, kw_only=True):
     @property
     def gripper_host(self) -> str:
         return self.gripper.host or self.arm.host
+
+    @property
+    def bus_config(self) -> str | None:
+        """The [cell] bus_config file, relative to the cell file; None when it names none."""
+        if not self.cell.bus_config:
+            return None
+        p = Path(self.cell.bus_config)
+        return str(p if p.is_absolute() or not self.path else Path(self.path).parent / p)
 
 
 def loads(text: str, where: str = "cell file") -> CellFile:

@@ -8,7 +8,9 @@ a fake is just another backend):
 - answers commands (zenoh queries with deadlines) with `done`, `refused` or
   `failed` and a reason;
 - refuses commands from a job that did not arm it, stale or duplicate sequence
-  numbers, and commands whose deadline has already passed;
+  numbers, and commands whose deadline has already passed; once armed, it refuses
+  to be armed by another job until the arming job disarms it or its runtime leaves
+  the bus;
 - runs one motion at a time; `stop` is never queued: it reaches the backend at
   once, even while a motion runs, and the running motion ends `failed: stopped`;
 - publishes the backend's state at its rate;
@@ -143,8 +145,12 @@ class DriverNode:
             return self._reply(cmd, "done", result={"armed": self._armed_job or ""})
         if cmd.action == "arm":
             with self._lock:
-                if self._armed_job not in (None, cmd.job_id) and self._busy:
-                    return self._reply(cmd, "refused", f"busy with {self._busy} for job {self._armed_job}")
+                # One job at a time: another job takes the node only after the job that armed it
+                # disarms it, or after its runtime has vanished from the bus (`_on_alive`).
+                if self._armed_job not in (None, cmd.job_id):
+                    busy = f" (busy with {self._busy})" if self._busy else ""
+                    return self._reply(cmd, "refused", f"armed by job {self._armed_job}{busy}: that job must "
+                                       "disarm it first, or its runtime leave the bus")
                 self._armed_job = cmd.job_id
             return self._reply(cmd, "done")
         if cmd.action == "disarm":
@@ -197,6 +203,11 @@ class DriverNode:
         # Watchdog: the runtime that commands this node vanished (crashed, hung past its lease, or
         # cut off by the network) while a motion runs. Nobody is left to stop it, so stop it here:
         # a runtime's death is a doubt like any other (found by tests/faults/test_fault_runtime.py).
+        if node == topics.RUNTIME and not alive:
+            with self._lock:
+                released, self._armed_job = self._armed_job, None
+            if released:
+                log.warning("the runtime of job %s left the bus: disarmed", released)
         if node == topics.RUNTIME and not alive and self._busy:
             log.error("the runtime vanished from the bus during %s: stopping", self._busy)
             self._stopped.set()

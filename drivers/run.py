@@ -25,7 +25,8 @@ NODES = ("arm", "vicon", "gripper")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="drivers.run")
     p.add_argument("node", choices=NODES)
-    p.add_argument("--bus", required=True)
+    p.add_argument("--bus", help="router endpoint (plain, unauthenticated)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config for this node (credentials, TLS)")
     p.add_argument("--cell", required=True, help="the cell file (plans/cell.toml)")
     p.add_argument("--cell-id", help="overrides the cell file's [cell] id")
     a = p.parse_args(argv)
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"drivers.run {a.node}: error: {e}\n")
         return e.exit_code
     cell_id = a.cell_id or cell.cell.id
-    bus = Bus(BusConfig.client(a.bus), cell_id, a.node)
+    bus = Bus(_bus_config(p, a), cell_id, a.node)
 
     def publish_fault(msg) -> None:  # noqa: ANN001 - a cellrt.messages.Fault
         bus.publish(topics.fault_key(cell_id, a.node), msg)
@@ -78,6 +79,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"drivers.run {a.node}: error: {e}\n")
         backend.close()
         return e.exit_code
+
+
+def _bus_config(p: argparse.ArgumentParser, a: argparse.Namespace) -> BusConfig:
+    if not (a.bus or a.bus_config):
+        p.error("one of --bus or --bus-config is required")
+    try:
+        cfg = BusConfig.given(a.bus, a.bus_config)
+        cfg.to_zenoh(a.node)  # every setting checked now, before the process touches its device
+        return cfg
+    except CellrtError as e:  # one line, exit 2: nothing of this node starts on a config it cannot honour
+        sys.stderr.write(f"{p.prog}: error: {e}\n")
+        sys.exit(e.exit_code)
 
 
 if __name__ == "__main__":

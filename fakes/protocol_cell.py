@@ -18,10 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from cellrt import launch, topics
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus import Bus
 from cellrt.errors import CellrtError
 from cellrt.launch import ProcessGroup
-from fakes.cell import FakeCellConfig
+from fakes.cell import FakeCellConfig, bus_args, launcher_config
 
 NOMINAL_FEED_MM_S = 10.0
 FAST_FEED_MM_S = 240.0  # `speed` 0: a 120 mm pass in half a second
@@ -150,16 +150,20 @@ def start_fakes(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float =
     arm = {"stale_state_s": 1.0, "servo_stale_s": 1.0, **cfg.arm_options}
     cell_path.write_text(protocol_cell_file(ur_host, vicon_host, cfg.cell_id, feed, cfg.z_limits_mm, cfg.vicon_mode,
                                             **arm))
-    common = ["--bus", cfg.endpoint, "--cell-id", cfg.cell_id]
-    group.start("plant", ["-m", "fakes.run", "world", *common, "--params", json.dumps(cfg.params), "--seed",
+    common = ["--cell-id", cfg.cell_id]
+
+    def bus(node: str) -> list[str]:
+        return bus_args(cfg.cell_bus, cfg.endpoint, node)
+
+    group.start("plant", ["-m", "fakes.run", "world", *bus("plant"), *common, "--params", json.dumps(cfg.params), "--seed",
                           str(cfg.seed), "--coupon", str(cfg.coupon),
                           *(["--state-file", str(cfg.state_file), "--job", cfg.job_id] if cfg.state_file else [])])
-    group.start("ur-controller", ["-m", "fakes.ur_controller", "--host", ur_host, *common,
+    group.start("ur-controller", ["-m", "fakes.ur_controller", "--host", ur_host, *bus("ur-controller"), *common,
                                   "--frame", json.dumps(FRAME), "--pins", PINS])
-    group.start("vicon-server", ["-m", "fakes.vicon_server", "--host", vicon_host, *common, "--mode", cfg.vicon_mode,
+    group.start("vicon-server", ["-m", "fakes.vicon_server", "--host", vicon_host, *bus("vicon-server"), *common, "--mode", cfg.vicon_mode,
                                  "--rate", str(cfg.vicon_rate_hz)])
-    with Bus(BusConfig.client(cfg.endpoint), cfg.cell_id, "launcher") as bus:
-        if bus.wait_for({"plant"}, timeout_s):
+    with Bus(launcher_config(cfg.cell_bus, cfg.endpoint), cfg.cell_id, "launcher") as b:
+        if b.wait_for({"plant"}, timeout_s):
             raise CellrtError(f"the fake world did not come up: {_tails(group)}")
     wait_listening(ur_host, 30004, timeout_s, group)
     wait_listening(vicon_host, 801, timeout_s, group)
@@ -170,10 +174,10 @@ def start(group: ProcessGroup, cfg: ProtocolCellConfig, timeout_s: float = 30.0)
     """Start the world, the two protocol fakes and the real drivers; wait until every driver is alive."""
     cell = start_fakes(group, cfg, timeout_s)
     for node in cfg.drivers:
-        group.start(node, ["-m", "drivers.run", node, "--bus", cfg.endpoint, "--cell", str(cell.cell_file),
+        group.start(node, ["-m", "drivers.run", node, *bus_args(cfg.cell_bus, cfg.endpoint, node), "--cell", str(cell.cell_file),
                            "--cell-id", cfg.cell_id])
-    with Bus(BusConfig.client(cfg.endpoint), cfg.cell_id, "launcher") as bus:
-        missing = bus.wait_for(set(cfg.drivers), timeout_s)
+    with Bus(launcher_config(cfg.cell_bus, cfg.endpoint), cfg.cell_id, "launcher") as b:
+        missing = b.wait_for(set(cfg.drivers), timeout_s)
     if missing:
         raise CellrtError(f"protocol cell did not come up: {', '.join(sorted(missing))} not alive ({_tails(group)})")
     cell.nodes += list(cfg.drivers)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from cellrt import topics
 from cellrt.bus import Bus, BusConfig, terminate_on_signals
+from cellrt.errors import CellrtError
 from cellrt.log import setup_logging
 from drivers.node import DriverNode, make_node
 
@@ -17,7 +18,8 @@ from drivers.node import DriverNode, make_node
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="fakes.run")
     p.add_argument("node", choices=["world", "arm", "vicon", "gripper"])
-    p.add_argument("--bus", required=True)
+    p.add_argument("--bus", help="router endpoint (plain, unauthenticated)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config for this node (credentials, TLS)")
     p.add_argument("--cell-id", default="cell1")
     p.add_argument("--speed", type=float, default=0.0)
     p.add_argument("--params", default="{}", help="plant parameters as JSON (world)")
@@ -30,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     setup_logging()
     node = "plant" if a.node == "world" else a.node
-    bus = Bus(BusConfig.client(a.bus), a.cell_id, node)
+    bus = Bus(_bus_config(p, a), a.cell_id, node)
     if a.node == "world":
         from fakes.plant import PlantParams
         from fakes.world import World, serve
@@ -57,6 +59,18 @@ def fake_node(kind: str, bus: Bus, speed: float, z_limits_mm: tuple[float, float
     if kind == "gripper":
         return make_node(bus, lambda n: FakeGripper(n, bus, speed), state_topic=topics.GRIPPER_STATE, state_period_s=0.1)
     raise ValueError(f"no fake driver {kind!r}")
+
+
+def _bus_config(p: argparse.ArgumentParser, a: argparse.Namespace) -> BusConfig:
+    if not (a.bus or a.bus_config):
+        p.error("one of --bus or --bus-config is required")
+    try:
+        cfg = BusConfig.given(a.bus, a.bus_config)
+        cfg.to_zenoh("plant" if a.node == "world" else a.node)  # every setting checked now, before the process touches its device
+        return cfg
+    except CellrtError as e:  # one line, exit 2: nothing of this node starts on a config it cannot honour
+        sys.stderr.write(f"{p.prog}: error: {e}\n")
+        sys.exit(e.exit_code)
 
 
 if __name__ == "__main__":

@@ -899,6 +899,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", required=True, help="loopback address to serve on, e.g. 127.0.0.7")
     p.add_argument("--control-port", type=int, default=CONTROL_PORT)
     p.add_argument("--bus", help="router endpoint: couple to the fake world (form, hold)")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell\'s bus config for this process")
     p.add_argument("--cell-id", default="cell1")
     p.add_argument("--frame", default="", help='toolpath frame as JSON {"origin_m": [...], "y_axis": [...], "z_axis": [...]}')
     p.add_argument("--pins", default="0,1,0,1", help="gripper pins: reference out, free out, reference in, free in")
@@ -917,8 +918,8 @@ def main(argv: list[str] | None = None) -> int:
     pins = Pins(*[int(x) for x in a.pins.split(",")])
     with terminate_on_signals() as stop, contextlib.ExitStack() as stack:
         plant = None
-        if a.bus:
-            bus = stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "ur-controller"))
+        if a.bus or a.bus_config:
+            bus = stack.enter_context(Bus(BusConfig.given(a.bus, a.bus_config), a.cell_id, "ur-controller"))
             plant = PlantCoupling(bus)
         v = [int(x) for x in (a.version.split(".") + ["0"] * 4)[:4]]
         dx, dy, dz = (float(x) for x in json.loads(a.start_offset))

@@ -373,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", required=True, help="loopback address to serve on, e.g. 127.0.0.8")
     p.add_argument("--control-port", type=int, default=CONTROL_PORT)
     p.add_argument("--bus", help="router endpoint: frames from the fake world")
+    p.add_argument("--bus-config", metavar="FILE", help="the cell\'s bus config for this process")
     p.add_argument("--cell-id", default="cell1")
     p.add_argument("--standalone-seed", type=int, default=0, help="without --bus: a plant of our own with this seed")
     p.add_argument("--subject", default="coupon")
@@ -386,8 +387,8 @@ def main(argv: list[str] | None = None) -> int:
 
     setup_logging()
     with terminate_on_signals() as stop, contextlib.ExitStack() as stack:
-        if a.bus:
-            source: Any = WorldSource(stack.enter_context(Bus(BusConfig.client(a.bus), a.cell_id, "vicon-server")))
+        if a.bus or a.bus_config:
+            source: Any = WorldSource(stack.enter_context(Bus(BusConfig.given(a.bus, a.bus_config), a.cell_id, "vicon-server")))
         else:
             source = PlantSource(a.standalone_seed)
         serve_until(stop, ViconServer(a.host, source, a.subject, a.rate, a.control_port, a.mode, a.lose_labels_mm),

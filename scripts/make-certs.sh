@@ -6,7 +6,8 @@
 #
 # DIR gets ca.pem (what every node trusts), ca-key.pem (keep it offline after this),
 # router.pem + router-key.pem, and <node>.pem + <node>-key.pem for each NODE (default:
-# runtime recorder arm vicon gripper operator). A node's certificate CN is its node name:
+# runtime recorder operator arm vicon gripper launcher viewer; add plant, ur-controller and
+# vicon-server for a fake cell on TLS). A node's certificate CN is its node name:
 # the router's access_control rules (plans/cell-tls.json5) grant rights by that CN.
 # ROUTER_SANS (default "IP:127.0.0.1,DNS:localhost") lists the names and addresses the
 # nodes use to reach the router; TLS checks the router's certificate against them, so add
@@ -19,7 +20,7 @@
 set -euo pipefail
 
 if [ $# -lt 1 ] || [ "$1" = "-h" ] || [ "$1" = "--help" ]; then
-  sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//' >&2
+  sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//' >&2
   exit 2
 fi
 command -v openssl >/dev/null 2>&1 || { echo "make-certs: openssl is not installed" >&2; exit 1; }
@@ -27,7 +28,7 @@ command -v openssl >/dev/null 2>&1 || { echo "make-certs: openssl is not install
 dir=$1
 shift
 nodes=("$@")
-[ ${#nodes[@]} -gt 0 ] || nodes=(runtime recorder arm vicon gripper operator)
+[ ${#nodes[@]} -gt 0 ] || nodes=(runtime recorder operator arm vicon gripper launcher viewer)
 sans=${ROUTER_SANS:-IP:127.0.0.1,DNS:localhost}
 days=${DAYS:-825}
 

@@ -81,6 +81,11 @@ def test_fake_cell_up_command_serves_until_sigterm():
     p = procs.cellrt("fake-cell", "up", "--bus", ep, "--seed", "4")
     line = p.stdout.readline().decode()
     assert f"fake cell cell1 up on {ep}" in line, p.stderr.read().decode()
-    with Bus(BusConfig.client(ep), "cell1", "probe") as bus:
+    # The default bus admits only the cell's own identities: the launcher's is in its runtime dir.
+    from cellrt import authority
+
+    config = authority.find_config("launcher", "cell1", ep)
+    assert config is not None and str(config.parent) in line
+    with Bus(BusConfig.from_file(config), "cell1", "launcher") as bus:
         assert bus.wait_for(set(NODES), 5.0) == set()
     assert procs.stop(p, timeout=15) == 0

@@ -154,16 +154,16 @@ def test_the_example_cell_file(pki, tmp_path):
     acl = router.zenoh["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert router.zenoh["transport/link/protocols"] == ["tls"]
+    # The rules are the role table's (cellrt/authority.py), with certificate CNs as the subjects.
+    from cellrt import authority
+
+    assert acl == authority.access_control(CELL, subject_key="cert_common_names")
     rules = {r["id"]: r for r in acl["rules"]}
-    subjects = {s["id"]: s for s in acl["subjects"]}
-    for policy in acl["policies"]:
-        assert set(policy["rules"]) <= set(rules) and set(policy["subjects"]) <= set(subjects), policy
-    every_node = {topics.ARM, topics.VICON, topics.GRIPPER, topics.RUNTIME, topics.RECORDER, topics.OPERATOR}
-    assert set(subjects["members"]["cert_common_names"]) == every_node
     assert all(r["permission"] == "allow" for r in rules.values())  # only allows, on a deny default
-    # Only the runtime's own policy may send commands.
-    senders = {s for p in acl["policies"] for r in p["rules"] if "query" in rules[r]["messages"]
-               and "ingress" in rules[r]["flows"] for s in p["subjects"]}
+    # Only the runtime's own policy may send commands to the drivers.
+    senders = {p["id"] for p in acl["policies"] for r in p["rules"] if "query" in rules[r]["messages"]
+               and "ingress" in rules[r]["flows"] and any(k.endswith(("/arm/cmd", "/vicon/cmd", "/gripper/cmd"))
+                                                          for k in rules[r]["key_exprs"])}
     assert senders == {"runtime"}
     # Each node's certificate is substituted when it opens; zenoh accepts the whole thing.
     z = BusConfig.from_file(pki.config).to_zenoh("arm")

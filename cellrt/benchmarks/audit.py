@@ -8,6 +8,9 @@
   McapSink. The audit runs in a child of a small wrapper process, so RUSAGE_CHILDREN sees
   only the audit. `audit_1GB_s` is that audit's wall time, `log_bytes` the file's size.
   CELLRT_BENCH_AUDIT_MB sets the size (default 1024) where disk or time is short.
+- crc_overhead_x: the audit of that big log with every CRC checked (chunks, attachments, the
+  data section: what `cellrt audit` does) over the same audit with the checks off, in this
+  process (median of 3 each, target <= 1.5).
 """
 
 from __future__ import annotations
@@ -118,10 +121,30 @@ def run(report) -> dict[str, float]:
         report(f"audit: synthetic log of {size / 2**20:.0f} MiB written in {time.perf_counter() - t0:.1f} s")
         rss, wall = _peak_rss(big)
         report(f"audit: big log audited in {wall:.1f} s, peak RSS {rss / 2**20:.0f} MiB")
+        with_crc, without = _crc_times(big)
+        report(f"audit: big log {with_crc:.1f} s with CRC checks, {without:.1f} s without")
     return {
         "six_cycle_s": statistics.median(times),
         "six_cycle_cycles": cycles,
         "peak_rss_1GB_bytes": rss,
         "audit_1GB_s": wall,
         "log_bytes": size,
+        "audit_1GB_crc_s": with_crc,
+        "audit_1GB_no_crc_s": without,
+        "crc_overhead_x": with_crc / without,
     }
+
+
+def _crc_times(log: Path) -> tuple[float, float]:
+    from cellrt import audit
+
+    def timed(validate: bool) -> float:
+        t0 = time.perf_counter()
+        audit.audit(log, validate_crcs=validate)
+        return time.perf_counter() - t0
+
+    runs = {True: [], False: []}
+    for _ in range(3):  # interleaved, so a change in the machine's load hits both alike
+        for validate in (True, False):
+            runs[validate].append(timed(validate))
+    return statistics.median(runs[True]), statistics.median(runs[False])

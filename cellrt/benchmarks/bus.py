@@ -4,29 +4,40 @@ Raw payloads (no message encoding), ping-pong: the echo process republishes
 what it hears. The figure is what one command/reply costs the runtime on this
 machine's loopback, before any JSON.
 
-Baselines in the same run: the same 100 B round trip with no CPU wake-latency
-request (cellrt/cpu_latency.py: what the nodes hold by default), and one hop
-with no router between the two processes.
+The headline figures run on the default bus as a launcher makes it: per-node
+user/password authentication and the access rules on the router (cellrt/authority.py,
+with two bench identities that may only ping and echo). Baselines in the same run: the
+same 100 B round trip on a router without authentication or rules (what security
+costs), with no CPU wake-latency request (cellrt/cpu_latency.py: what the nodes hold by
+default), and one hop with no router between the two processes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
-from cellrt import cpu_latency
+from cellrt import authority, cpu_latency
 from cellrt.benchmarks import procs
 from cellrt.bus import Bus, BusConfig
 
 CELL = "bench"
 NO_REQUEST = {cpu_latency.ENV: "off"}
+# The bench's two identities: exactly what a ping and its echo need, nothing else.
+ROLES = {
+    "pinger": authority.Role(publish=("echo/ping",), token=False),
+    "echo": authority.Role(publish=("echo/pong",)),
+}
 
 
-def _echo(ep: str) -> None:
+def _echo(ep: str, config: str = "") -> None:
     from cellrt.bus import terminate_on_signals
 
-    with terminate_on_signals() as stop, Bus(BusConfig.client(ep), CELL, "echo") as bus:
+    cfg = BusConfig.from_file(config) if config else BusConfig.client(ep)
+    with terminate_on_signals() as stop, Bus(cfg, CELL, "echo") as bus:
         pong = bus.session.declare_publisher(f"cell/{CELL}/echo/pong")
         bus.session.declare_subscriber(f"cell/{CELL}/echo/ping", lambda s: pong.put(s.payload))
         bus.declare_alive()
@@ -56,16 +67,35 @@ def _rtt(bus: Bus, size: int, n: int) -> list[float]:
     return out
 
 
-def _through_router(report, sizes: list[tuple[str, int, int]], env: dict[str, str] | None) -> dict[str, list]:
+@contextlib.contextmanager
+def _secured_router(env: dict[str, str] | None) -> Iterator[tuple[str, authority.CellCredentials]]:
+    ep = procs.free_endpoint()
+    with authority.CellCredentials.create(CELL, ep, ROLES) as creds:
+        p = procs.spawn("-m", "cellrt.cli", "router", "--bus-config", str(creds.router_config), env=env)
+        try:
+            procs.wait_listening(ep)
+            yield ep, creds
+        finally:
+            procs.stop(p)
+
+
+def _through_router(report, sizes: list[tuple[str, int, int]], env: dict[str, str] | None,
+                    secured: bool = True) -> dict[str, list]:
     """Round trips pinger -> router -> echo -> router -> pinger, all three processes asking for
-    the wake-latency request or (env=NO_REQUEST) none of them."""
+    the wake-latency request or (env=NO_REQUEST) none of them; on the default (authenticated,
+    access-controlled) bus, or with `secured=False` on a router that admits anyone."""
     out: dict[str, list] = {}
-    with procs.router(env) as ep:
-        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep, env=env)
+    with contextlib.ExitStack() as stack:
+        if secured:
+            ep, creds = stack.enter_context(_secured_router(env))
+            echo_args, cfg = [str(creds.config("echo"))], BusConfig.from_file(creds.config("pinger"))
+        else:
+            ep = stack.enter_context(procs.router(env))
+            echo_args, cfg = [], BusConfig.client(ep)
+        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "echo", ep, *echo_args, env=env)
         with procs.children(echo):
             if echo.stdout.readline().strip() != b"ready":
                 raise RuntimeError("echo peer did not start")
-            cfg = BusConfig.client(ep)
             if env:
                 cfg.wake_latency_us = None
             with Bus(cfg, CELL, "pinger") as bus:
@@ -80,6 +110,7 @@ def run(report) -> dict[str, float]:
     # strictest holder on the machine: another cell process running now would blur it).
     free = _through_router(report, [("100 B, no wake-latency request", 100, 3000)], NO_REQUEST)
     held = _through_router(report, [("100 B", 100, 3000), ("20 kB", 20_000, 1000)], None)
+    open_bus = _through_router(report, [("100 B, unauthenticated", 100, 3000)], None, secured=False)
     # One hop: the pinger itself hosts the router.
     ep2 = procs.free_endpoint()
     with Bus(BusConfig.router(ep2), CELL, "pinger") as bus:
@@ -98,6 +129,8 @@ def run(report) -> dict[str, float]:
         "rtt_20kB_p50_us": procs.percentile(large, 50),
         "rtt_20kB_p99_us": procs.percentile(large, 99),
         "rtt_100B_no_wake_request_p50_us": procs.percentile(base, 50),
+        "rtt_100B_unauthenticated_p50_us": procs.percentile(open_bus["100 B, unauthenticated"], 50),
+        "auth_overhead_us": procs.percentile(small, 50) - procs.percentile(open_bus["100 B, unauthenticated"], 50),
         "wake_request_speedup_x": procs.percentile(base, 50) / procs.percentile(small, 50),
         "wake_request_held": int(request is not None),
         "rtt_100B_direct_p50_us": procs.percentile(direct, 50),
@@ -106,4 +139,4 @@ def run(report) -> dict[str, float]:
 
 if __name__ == "__main__":
     if sys.argv[1] == "echo":
-        _echo(sys.argv[2])
+        _echo(sys.argv[2], sys.argv[3] if len(sys.argv) > 3 else "")

@@ -138,6 +138,7 @@ class NetPair:
 def runtime_main(argv: list[str]) -> int:
     """The runtime half of a dry run, against a router elsewhere; the outcome as JSON in --result."""
     import argparse
+    import dataclasses
     import json
     import time
 
@@ -150,6 +151,7 @@ def runtime_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="netsplit.py runtime")
     p.add_argument("plan")
     p.add_argument("--bus", required=True)
+    p.add_argument("--bus-config", help="the runtime's credentials of the cell (its endpoint is replaced by --bus)")
     p.add_argument("--result", required=True)
     a = p.parse_args(argv)
     setup_logging()
@@ -162,7 +164,10 @@ def runtime_main(argv: list[str]) -> int:
     out: dict = {"outcome": "", "fault": "", "lost": [], "cycles": []}
     try:
         prep = prepare(DryRunOptions(plan=a.plan))
-        with Bus(BusConfig.client(a.bus), prep.plan.job.cell_id, "runtime") as bus:
+        cfg = BusConfig.client(a.bus)
+        if a.bus_config:
+            cfg = dataclasses.replace(BusConfig.from_file(a.bus_config), connect=[a.bus])
+        with Bus(cfg, prep.plan.job.cell_id, "runtime") as bus:
             rt = Runtime(prep.plan, prep.twin, bus, twin_hash=prep.twin_hash, progress=say)
             say(f"job {rt.job_id}: runtime on {a.bus}")
             result = rt.run()
@@ -189,13 +194,14 @@ def watch_main(argv: list[str]) -> int:
     from cellrt.bus import Bus, BusConfig
 
     ep, state, cycle = argv[0], argv[1], int(argv[2])
+    config = BusConfig.from_file(argv[3]) if len(argv) > 3 else BusConfig.client(ep)
     seen = threading.Event()
 
     def on_transition(msg: m.StateTransition, key: str) -> None:
         if msg.dest == state and msg.cycle == cycle:
             seen.set()
 
-    with Bus(BusConfig.client(ep), "cell1", "netwatch") as bus:
+    with Bus(config, "cell1", "netwatch") as bus:
         bus.subscribe(topics.RUNTIME_TRANSITION, m.StateTransition, on_transition)
         print("watching", flush=True)
         ok = seen.wait(60.0)

@@ -95,9 +95,18 @@ def start_cell(net: netsplit.NetPair, plan: Path, log: Path):
     return cell, rec
 
 
+def credentials(node: str) -> str:
+    """`node`'s bus config of the fake cell on CELL_EP (its launcher made it: docs/security.md)."""
+    from cellrt import authority
+
+    found = authority.find_config(node, "cell1", CELL_EP)
+    assert found is not None, "the fake cell's credentials are not in the runtime directory"
+    return str(found)
+
+
 def start_runtime(net: netsplit.NetPair, plan: Path, ep: str, result: Path):
     return procs.spawn(net.exec_args(net.ctl, sys.executable, str(Path(netsplit.__file__)), "runtime", str(plan),
-                                     "--bus", ep, "--result", str(result)))
+                                     "--bus", ep, "--bus-config", credentials("runtime"), "--result", str(result)))
 
 
 def stop_cell(cell, rec) -> None:
@@ -168,7 +177,7 @@ def test_link_cut_mid_pass(net, tmp_path):
     cell, rec = start_cell(net, plan, log)
     # A probe on the cell's side of the link says when the first pass starts (--speed 20: 0.6 s).
     watch = procs.spawn(net.exec_args(net.cell, sys.executable, str(Path(netsplit.__file__)), "watch", CELL_EP,
-                                      "stream", "1"))
+                                      "stream", "1", credentials("viewer")))
     seen: list[str] = []
     wait_line(watch, "watching", 20, seen)
     rt = start_runtime(net, plan, CELL_EP, result)

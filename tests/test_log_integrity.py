@@ -107,6 +107,7 @@ def _copy_with(src: Path, dst: Path, extra: list[tuple[str, str, bytes]] | None 
     messages appended (key, type name, payload), metadata through `metadata_edit`."""
     st = LogState(path=src)
     msgs = list(iter_log(src, st))
+    dst.unlink(missing_ok=True)  # the sink never writes over a log: each case replaces the last one's
     sink = McapSink(dst)
     for x in msgs:
         data = edit(x) if edit else x.data
@@ -187,10 +188,22 @@ def test_a_log_that_tells_another_story_than_one_jobs_runtime_fails(log, tmp_pat
 def test_resume_refuses_a_log_that_fails_the_checks(log, tmp_path):
     # A finished job whose last chunk (with its JobEnd) is damaged: without the CRC checks it
     # would look interrupted, and resume would move the arm again.
-    recs = layout(log)
-    last_off, last_len = [(off, n) for off, op, n in recs if op == Opcode.CHUNK][-1]
-    bad = damaged(log, tmp_path / "finished-but-damaged.mcap",
-                  lambda d: d.__setitem__(last_off + 9 + last_len // 2, d[last_off + 9 + last_len // 2] ^ 0x10))
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    end_ns = next(x.log_time_ns for x in iter_log(log) if x.type_name == "JobEnd")
+    data = log.read_bytes()
+    chunks = [(off, n) for off, op, n in layout(log) if op == Opcode.CHUNK]
+
+    def holds_end(off: int, n: int) -> bool:
+        c = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + n])))
+        return c.message_start_time <= end_ns <= c.message_end_time
+
+    off, n = next((off, n) for off, n in chunks if holds_end(off, n))
+    pos = off + 9 + n - 8  # inside the chunk's compressed records
+    bad = damaged(log, tmp_path / "finished-but-damaged.mcap", lambda d: d.__setitem__(pos, d[pos] ^ 0x10))
     with pytest.raises(BadInput, match="fails its integrity checks"):
         resume.read(bad)
     point = resume.read(bad, accept_integrity_problems=True)  # told otherwise: the caller's decision

@@ -23,7 +23,9 @@ from cellrt import messages as m
 from cellrt import topics
 from drivers.cellfile import CellFile
 from drivers.node import Action, ActionError, DriverNode
-from drivers.ur import S_DI, S_DO, Monitor, RtdeWorker, WorkerError
+from drivers.rtde_child import S_DI, S_DO
+from drivers.rtde_worker import RtdeWorker, WorkerError, start_worker
+from drivers.ur_monitor import Monitor
 
 log = logging.getLogger("cellrt.driver.gripper")
 
@@ -57,19 +59,15 @@ class UrGripper:
                 old.kill()
             w = RtdeWorker(self.host, self.cell.arm.frequency_hz, control=False, io=True)
             try:
-                self.connect_s = w.start(self.cfg.connect_timeout_s)
+                self.connect_s = start_worker(w, self.cfg.connect_timeout_s)
             except WorkerError as e:
                 raise ActionError(str(e)) from None
-            deadline = time.monotonic() + 1.0
-            while w.snapshot() is None and time.monotonic() < deadline:
-                time.sleep(0.005)
-            self.monitor.problem = ""
-            self.monitor._last_stamp = (-1.0, time.monotonic())
+            self.monitor.rearm()
             self.worker = w
             return self.connect_s
 
     def _fault(self, cause: str, detail: str) -> None:
-        job = (self.node._armed_job or "") if self.node is not None else ""
+        job = self.node.armed_job if self.node is not None else ""
         try:
             self.publish_fault(m.Fault(job_id=job, node=topics.GRIPPER, cause=cause, detail=f"gripper: {detail}"))
         except Exception as e:

@@ -183,6 +183,11 @@ class DriverNode:
             self._motion.release()
 
     @property
+    def armed_job(self) -> str:
+        """The job this node is armed for ('' when none)."""
+        return self._armed_job or ""
+
+    @property
     def stop_requested(self) -> threading.Event:
         """Backends poll this inside long motions to end them early."""
         return self._stopped

@@ -252,6 +252,12 @@ class UrArm:
                 return
             log.error("the motion did not confirm its stop within %.2f s", deadline_s)
         self._dashboard_stop("ur_rtde did not confirm the stop")
+        if w.busy and _cause(problem) in _LINK_BROKEN:
+            # The call the child is blocked in waits on the link that failed (a moveL on a frozen stream
+            # waits out its own timeout, minutes). The arm is stopped through the dashboard by now: end
+            # the child, and with it the call, so the fault reaches the runtime at once.
+            log.error("ending the ur_rtde process: its %s waits on the link that failed", w.busy)
+            w.kill()
 
     def _dashboard_stop(self, why: str) -> None:
         with self._dashboard_lock:  # two stops at once (the monitor's, the runtime's) send one

@@ -87,6 +87,7 @@ class _ReplyErr:
 class Reply:
     ok: Sample | None
     err: _ReplyErr | None = None
+    replier_id: str | None = None  # the answering session, as zenoh names it
 
 
 class _Delivery:
@@ -123,18 +124,21 @@ _STOP = object()
 class Query:
     """A query as a queryable sees it; replies go straight to the asking get."""
 
-    def __init__(self, key: str, payload: _Bytes | None, attachment: _Bytes | None, get: _PendingGet) -> None:
+    def __init__(self, key: str, payload: _Bytes | None, attachment: _Bytes | None, get: _PendingGet,
+                 replier: str) -> None:
         self.key_expr = key
+        self._replier = replier
         self.payload = payload
         self.attachment = attachment
         self._get = get
         self._dropped = False
 
     def reply(self, key: str, payload: Any, *, encoding: Any = None, attachment: Any = None) -> None:
-        self._get.deliver(Reply(ok=Sample(str(key), _zbytes(payload), _zbytes(attachment))))  # type: ignore[arg-type]
+        self._get.deliver(Reply(ok=Sample(str(key), _zbytes(payload), _zbytes(attachment)),  # type: ignore[arg-type]
+                                replier_id=self._replier))
 
     def reply_err(self, payload: Any, *, encoding: Any = None) -> None:
-        self._get.deliver(Reply(ok=None, err=_ReplyErr(_zbytes(payload))))  # type: ignore[arg-type]
+        self._get.deliver(Reply(ok=None, err=_ReplyErr(_zbytes(payload)), replier_id=self._replier))  # type: ignore[arg-type]
 
     def drop(self) -> None:
         if not self._dropped:
@@ -200,13 +204,13 @@ class LoopbackHub:
         self._lock = threading.RLock()
         self._ids = itertools.count()
         self._subs: dict[int, tuple[str, _Delivery]] = {}
-        self._queryables: dict[int, tuple[str, Callable[[Query], None]]] = {}
+        self._queryables: dict[int, tuple[str, Callable[[Query], None], str]] = {}
         self._tokens: dict[int, str] = {}
         self._alive_subs: dict[int, tuple[str, _Delivery]] = {}
         self.puts = 0
 
     def session(self) -> LoopbackSession:
-        return LoopbackSession(self)
+        return LoopbackSession(self, f"loopback-{next(self._ids)}")
 
     # --- data ---------------------------------------------------------------------
 
@@ -231,10 +235,10 @@ class LoopbackHub:
 
         return _Declared(undeclare)
 
-    def queryable(self, key: str, callback: Callable[[Query], None]) -> _Declared:
+    def queryable(self, key: str, callback: Callable[[Query], None], owner: str) -> _Declared:
         i = next(self._ids)
         with self._lock:
-            self._queryables[i] = (key, callback)
+            self._queryables[i] = (key, callback, owner)
 
         def undeclare() -> None:
             with self._lock:
@@ -244,10 +248,11 @@ class LoopbackHub:
 
     def get(self, key: str, handler: Any, payload: Any, attachment: Any, timeout_s: float) -> None:
         with self._lock:
-            targets = [cb for pattern, cb in self._queryables.values() if key_matches(pattern, key) or key_matches(key, pattern)]
+            targets = [(cb, owner) for pattern, cb, owner in self._queryables.values()
+                       if key_matches(pattern, key) or key_matches(key, pattern)]
         pending = _PendingGet(handler, len(targets), timeout_s)
-        for cb in targets:
-            q = Query(key, _zbytes(payload), _zbytes(attachment), pending)
+        for cb, owner in targets:
+            q = Query(key, _zbytes(payload), _zbytes(attachment), pending, owner)
             # Each queryable hears the query on a thread of its own, as with zenoh's receive threads.
             threading.Thread(target=cb, args=(q,), name="loopback-query", daemon=True).start()
 
@@ -319,8 +324,9 @@ class _Liveliness:
 class LoopbackSession:
     """The subset of zenoh.Session that `Bus` uses, on a LoopbackHub."""
 
-    def __init__(self, hub: LoopbackHub) -> None:
+    def __init__(self, hub: LoopbackHub, session_id: str) -> None:
         self.hub = hub
+        self.session_id = session_id
         self._declared: list[_Declared] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -337,7 +343,7 @@ class LoopbackSession:
         return self._track(self.hub.subscribe(str(key), callback))
 
     def declare_queryable(self, key: str, callback: Callable[[Query], None], **_: Any) -> _Declared:
-        return self._track(self.hub.queryable(str(key), callback))
+        return self._track(self.hub.queryable(str(key), callback, self.session_id))
 
     def put(self, key: str, payload: Any, *, attachment: Any = None, **_: Any) -> None:
         self.hub.put(str(key), payload, attachment)

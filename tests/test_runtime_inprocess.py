@@ -177,3 +177,23 @@ def test_a_model_error_beyond_the_plans_limit_faults(prep, tmp_path):
         result = rt.run()
     assert result.outcome == "faulted"
     assert "model" in result.fault or "prediction" in result.fault
+
+
+def test_a_second_vicon_responder_faults_the_job_naming_both(prep, tmp_path):
+    """An impostor answering on the Vicon's command key, however late within the query, is a fault, never a pick."""
+    import time
+
+    with _cell(prep, tmp_path) as cell:
+        impostor = cell.bus("impostor")
+
+        def forged(cmd: m.Command) -> m.Reply:
+            time.sleep(0.05)  # later than the real Vicon: zenoh's default consolidation would keep this one
+            return m.Reply(job_id=cmd.job_id, seq=cmd.seq, status="done", result={})
+
+        impostor.serve(topics.VICON, forged)
+        rt = Runtime(prep.plan, prep.twin, cell.bus(topics.RUNTIME), twin_hash=prep.twin_hash)
+        result = rt.run()
+        runs = sum(1 for a, _, _ in _arm_history(cell) if a == "run_toolpath")
+    assert result.outcome == "faulted"
+    assert "2 replies from vicon" in result.fault and result.fault.count("session loopback-") == 2, result.fault
+    assert runs == 0  # the first capture already had two answers: nothing moved

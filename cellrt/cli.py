@@ -5,8 +5,10 @@ Each group of subcommands lives in a small `*commands` module with a
 stays fast and torch is imported only by the commands that train. A
 subcommand's handler is named as "module:function" and imported when it runs.
 
-Exit codes: 0 success, 1 a job faulted (or a command failed), 2 bad input.
-Errors are one line on stderr; `--debug` shows the traceback instead.
+Exit codes: 0 success, 1 a job faulted or was aborted (or a command failed), 2 bad input
+(nothing ran), 3 a job ran to its end without reaching its tolerance, 130 Ctrl-C. A job's exit
+code is its verdict (cellrt/verdict.py): 0 met, 3 not met, 1 faulted or aborted.
+Errors are one line on stderr; `--debug` (before or after the subcommand) shows the traceback.
 """
 
 from __future__ import annotations
@@ -30,6 +32,14 @@ _COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+EXIT_CODES = """exit codes:
+  0    success; for a job: its tolerance was met
+  1    a job faulted or was aborted, or a command failed
+  2    bad input (plan, cell file, twin file, arguments): nothing ran
+  3    a job ran to its last cycle without reaching its tolerance
+  130  interrupted (Ctrl-C)"""
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2, like every other bad input
         sys.stderr.write(f"{self.prog}: error: {message}\n")
@@ -40,13 +50,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="cellrt",
         description="Runtime for a robotic English-wheel forming cell with an adaptive digital twin.",
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"cellrt {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    _debug_everywhere(sub)
     return parser
+
+
+def _debug_everywhere(sub: argparse._SubParsersAction) -> None:
+    """`cellrt dry-run --debug` as well as `cellrt --debug dry-run`. SUPPRESS as the default keeps a
+    subcommand from resetting a --debug given before it."""
+    for p in set(sub.choices.values()):
+        if not any("--debug" in a.option_strings for a in p._actions):
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks and debug logging")
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                _debug_everywhere(a)
 
 
 def _resolve(target: str):

@@ -17,11 +17,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellrt import lifeline, logtarget
+from cellrt import jobfile, lifeline, logtarget, verdict
 from cellrt import plan as planlib
 from cellrt.bus import Bus, BusConfig
 from cellrt.errors import BadInput, CellrtError
+from cellrt.jobfile import operator_identity
 from cellrt.launch import ProcessGroup
+from cellrt.progress import Display
 from cellrt.recorder import default_log_path, job_identity
 from cellrt.topics import DRIVERS
 
@@ -165,10 +167,14 @@ def _run_job(opts: DryRunOptions):
 
     cell_bus = CellBus.open(cell_id, opts.endpoint, opts.bus_config)
     endpoint = cell_bus.connect_endpoint
-    say = (lambda line: None) if opts.quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
+    display = Display(opts.quiet, t0=t_start)
+    say = display.say
     child_logs = Path(tempfile.mkdtemp(prefix="cellrt-dry-run-"))
     result = None
-    with cell_bus, ProcessGroup(child_logs) as group:
+    with cell_bus, ProcessGroup(child_logs) as group, jobfile.registered(
+            endpoint, cell_id, plan.job.name, kind="resume" if point is not None else "dry-run", log=str(log_path),
+            credentials_dir=_credentials_dir(cell_bus), bus_config=str(opts.bus_config) if opts.bus_config else None,
+    ) as entry:
         try:
             start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
             recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
@@ -190,10 +196,12 @@ def _run_job(opts: DryRunOptions):
             result = drive(
                 cell_bus.config("runtime"), cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
-                                    options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text),
-                f", seed {prep.seed}",
+                                    options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text,
+                                    event=display.event, live=display.live),
+                f", seed {prep.seed}", entry,
             )
         finally:
+            display.close()
             stop_cell(group)
     check_recorder(recorder, log_path, child_logs)
     # The children's output is kept only to explain a failed recorder (above); left behind, one
@@ -202,7 +210,7 @@ def _run_job(opts: DryRunOptions):
     wall = time.monotonic() - t_start
     if result is None:
         return 1, None, log_path, wall
-    return (0 if result.outcome == "done" else 1), result, log_path, wall
+    return verdict.exit_code(result.verdict), result, log_path, wall
 
 
 def recorder_job_args(plan: planlib.Plan, job_id: str) -> list[str]:
@@ -211,18 +219,29 @@ def recorder_job_args(plan: planlib.Plan, job_id: str) -> list[str]:
     return ["--job-id", job_id, "--twin", str(plan.twin_path)]
 
 
-def drive(config: BusConfig, cell_id: str, say, make_runtime, detail: str = ""):
+def _credentials_dir(cell_bus) -> str | None:  # noqa: ANN001 - cellrt.cellbus.CellBus
+    """Where the cell's per-node credentials are (the operator's among them), for `cellrt ctl`."""
+    creds = getattr(cell_bus, "credentials", None)
+    return str(creds.dir) if creds is not None else None
+
+
+def drive(config: BusConfig, cell_id: str, say, make_runtime, detail: str = "", entry=None):
     """Join the bus as the runtime, run the job; Ctrl-C still ends in a safe stop and a closed log."""
 
     with Bus(config, cell_id, "runtime") as bus:
         rt = make_runtime(bus)
-        say(f"job {rt.job_id}: {rt.plan.job.name}, adaptation {'on' if rt.adapt else 'off'}{detail}")
+        if entry is not None:  # `cellrt ctl` finds the job by its id from here on
+            entry.update(job_id=rt.job_id)
+        say(f"job {rt.job_id}: {rt.plan.job.name}, adaptation {'on' if rt.adapt else 'off'}{detail}; "
+            f"tolerance {rt.plan.job.tolerance_mm:g} mm in at most {rt.plan.job.max_cycles} cycles")
         try:
             result = rt.run()
         except KeyboardInterrupt:
             result = rt.result
             say("interrupted: arm stopped, closing the log")
         time.sleep(0.3)  # let the last records reach the recorder
+    r = result
+    say(f"job {r.job_id}: {r.outcome}; " + verdict.describe(r.verdict, r.final_max_error_mm, r.tolerance_mm))
     return result
 
 
@@ -257,25 +276,39 @@ def check_recorder(recorder, log_path: Path, child_logs: Path) -> None:
                           f"the recorder's output is in {child_logs}")
 
 
-def _confirm(opts: DryRunOptions):
-    """Ask the operator at a terminal; without one, only --accept-mismatch says yes."""
+class _Confirm:
+    """Ask the operator at a terminal; without one, only --accept-mismatch says yes. Who answered and
+    how (`who`, `via`, `how`) goes into the job's log with the answer."""
 
-    def ask(question: str) -> bool:
-        if opts.accept_mismatch:
+    def __init__(self, accept: bool) -> None:
+        self.accept = accept
+        self.who = operator_identity()
+        self.via = "terminal"
+        self.how = ""
+
+    def __call__(self, question: str) -> bool:
+        if self.accept:
+            self.via, self.how = "command line", "--accept-mismatch"
             return True
         if not sys.stdin.isatty():
+            self.via, self.who, self.how = "none", "", "no terminal to ask: refused"
             return False
         sys.stderr.write(f"{question} [y/N] ")
         sys.stderr.flush()
-        return sys.stdin.readline().strip().lower() in ("y", "yes")
+        yes = sys.stdin.readline().strip().lower() in ("y", "yes")
+        self.how = "answered at the terminal"
+        return yes
 
-    return ask
+
+def _confirm(opts: DryRunOptions) -> _Confirm:
+    return _Confirm(opts.accept_mismatch)
 
 
 def _summary(result, log_path: Path, wall_s: float) -> None:
     out = sys.stdout
     cycles = [c for c in result.cycles if c.index > 0]
     out.write(f"job {result.job_id}: {result.outcome}" + (f" ({result.fault})" if result.fault else "") + "\n")
+    out.write("verdict: " + verdict.describe(result.verdict, result.final_max_error_mm, result.tolerance_mm) + "\n")
     out.write(f"{'cycle':>5}  {'max |x - r| mm':>14}  {'RLS':>4}  {'solve ms':>8}\n")
     for c in result.cycles:
         out.write(f"{c.index:>5}  {c.max_error_mm:>14.2f}  {'yes' if c.rls_updated else '':>4}  {c.solve_ms:>8.2f}\n")

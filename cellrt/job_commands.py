@@ -44,21 +44,41 @@ def register(sub) -> None:
     up.add_argument("--speed", type=float, default=0.0)
     up.set_defaults(handler="cellrt.job_commands:fake_cell_main")
 
-    p = sub.add_parser("ctl", help="operator commands to a running job: pause, resume, abort")
+    p = sub.add_parser(
+        "ctl", help="operator commands to a running job: pause, resume, abort",
+        description="Without --bus, finds the jobs this user runs on this host (each launcher records its bus "
+        "in a per-user runtime file); with several, asks which (without a terminal: lists them, exit 2).",
+    )
     p.add_argument("action", choices=["pause", "resume", "abort"])
     p.add_argument("--job", default="", help="only this job id (default: whichever job runs on the cell)")
     p.add_argument("--reason", default="", help="recorded with the request")
     add_bus_args(p)
-    p.set_defaults(handler="cellrt.job_commands:ctl_main")
+    p.set_defaults(handler="cellrt.job_commands:ctl_main", cell_id=None)
 
     p = sub.add_parser("machine", help="the cycle state machine")
     p.add_argument("--draw", metavar="FILE", required=True, help="render the diagram (.png/.svg/.pdf; needs graphviz)")
     p.set_defaults(handler="cellrt.job_commands:machine_main")
 
 
+MAX_SPEED = 1000.0
+
+
+def check_speed(speed: float) -> float:
+    """--speed: 0 (as fast as possible) or a factor of real time up to MAX_SPEED."""
+    import math
+
+    from cellrt.errors import BadInput
+
+    if not math.isfinite(speed) or not 0.0 <= speed <= MAX_SPEED:
+        raise BadInput("--speed", f"expected 0 (as fast as possible) or a factor of real time up to "
+                       f"{MAX_SPEED:g}, got {speed:g}")
+    return speed
+
+
 def dry_run_main(args: argparse.Namespace) -> int:
     from cellrt.dryrun import DryRunOptions, dry_run
 
+    check_speed(args.speed)
     return dry_run(
         DryRunOptions(
             plan=args.plan,
@@ -77,6 +97,7 @@ def dry_run_main(args: argparse.Namespace) -> int:
 def resume_main(args: argparse.Namespace) -> int:
     from cellrt.dryrun import DryRunOptions, dry_run
 
+    check_speed(args.speed)
     return dry_run(
         DryRunOptions(
             plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet, bus_config=args.bus_config,
@@ -93,11 +114,13 @@ def fake_cell_main(args: argparse.Namespace) -> int:
     from cellrt.bus import default_endpoint
     from fakes.cell import up
 
+    check_speed(args.speed)
     return up(None if args.bus_config else (args.bus or default_endpoint()), args.cell_id, args.plan, args.seed,
               args.speed, Path(tempfile.mkdtemp(prefix="cellrt-fake-")), bus_config=args.bus_config)
 
 
 def ctl_main(args: argparse.Namespace) -> int:
+    import os
     import sys
     import time
 
@@ -105,17 +128,58 @@ def ctl_main(args: argparse.Namespace) -> int:
     from cellrt import topics
     from cellrt.bus import Bus
     from cellrt.bus_commands import bus_config
+    from cellrt.jobfile import operator_identity
 
+    where = ""
+    if not args.bus and not args.bus_config and not os.environ.get("CELLRT_BUS"):
+        found = _find_job(args.job)
+        if found is None:
+            return 2
+        args.bus, where = found.endpoint, f" ({found.label()})"
+        args.bus_config = found.data.get("bus_config") or None
+        args.cell_id = args.cell_id or found.cell_id
+        args.job = args.job or str(found.data.get("job_id") or "")
+    cell_id = args.cell_id = args.cell_id or "cell1"
     # The operator's identity: --bus-config, else the running cell's own credentials (found in this
     # user's runtime directory: docs/security.md), else a plain session (a router without auth).
-    with Bus(bus_config(args, node=topics.OPERATOR), args.cell_id, topics.OPERATOR) as bus:
+    with Bus(bus_config(args, node=topics.OPERATOR), cell_id, topics.OPERATOR) as bus:
         if topics.RUNTIME not in bus.alive_nodes():
-            sys.stderr.write(f"cellrt ctl: no job is running on cell {args.cell_id}\n")
+            sys.stderr.write(f"cellrt ctl: no job is running on cell {cell_id}{where}\n")
             return 1
-        bus.publish(topics.OPERATOR_REQUEST, m.Operator(action=args.action, job_id=args.job, reason=args.reason))
+        bus.publish(topics.OPERATOR_REQUEST, m.Operator(action=args.action, job_id=args.job, reason=args.reason,
+                                                        who=operator_identity(), via="ctl"))
         time.sleep(0.2)  # let the sample leave before the session closes
-    sys.stderr.write(f"cellrt ctl: {args.action} sent to cell {args.cell_id}\n")
+    sys.stderr.write(f"cellrt ctl: {args.action} sent to cell {cell_id}{where}\n")
     return 0
+
+
+def _find_job(job_id: str):
+    """The one running job of this user (or the one with this id); asks at a terminal when several run.
+    None after saying why (exit 2: the command cannot tell where to send)."""
+    import sys
+
+    from cellrt import jobfile
+
+    jobs = jobfile.running()
+    if job_id:
+        jobs = [j for j in jobs if j.data.get("job_id") == job_id] or jobs
+    if len(jobs) == 1:
+        return jobs[0]
+    if not jobs:
+        sys.stderr.write(f"cellrt ctl: error: no running job found in {jobfile.runtime_dir()} "
+                         "(start one, or name its bus with --bus)\n")
+        return None
+    listing = "".join(f"  {i}. {j.label()}\n" for i, j in enumerate(jobs, 1))
+    if not sys.stdin.isatty():
+        sys.stderr.write(f"cellrt ctl: error: {len(jobs)} jobs are running; name one with --job ID or --bus:\n{listing}")
+        return None
+    sys.stderr.write(f"{len(jobs)} jobs are running:\n{listing}which one? [1-{len(jobs)}] ")
+    sys.stderr.flush()
+    answer = sys.stdin.readline().strip()
+    if not answer.isdigit() or not 1 <= int(answer) <= len(jobs):
+        sys.stderr.write(f"cellrt ctl: error: {answer!r} is not one of 1-{len(jobs)}\n")
+        return None
+    return jobs[int(answer) - 1]
 
 
 def machine_main(args: argparse.Namespace) -> int:

@@ -208,6 +208,7 @@ class JobMetadata(Message, kw_only=True):
     cell_id: str
     software_version: str
     plan_toml: str = ""
+    plan_path: str = ""  # where the plan was read from (its hash is that of plan_toml)
     cell_file: str = ""
     twin_hash: str = ""
     twin_path: str = ""
@@ -229,12 +230,20 @@ class CycleRecord(Message, kw_only=True):
     solve_ms: float = 0.0
 
 
+Verdict = Literal["met", "not_met", "faulted", "aborted"]
+
+
 class JobEnd(Message, kw_only=True):
+    """How a job ended. `verdict` judges the part against its tolerance (cellrt/verdict.py); logs
+    written before it existed lack it (and `tolerance_mm`), and the audit derives it from the plan."""
+
     job_id: str
     outcome: Literal["done", "faulted", "aborted"]
     cycles: int
     final_max_error_mm: float | None = None
     detail: str = ""
+    verdict: Verdict | None = None
+    tolerance_mm: float | None = None
 
 
 class RecorderStats(Message, kw_only=True):
@@ -254,11 +263,35 @@ class RecorderStats(Message, kw_only=True):
 
 
 class Operator(Message, kw_only=True):
-    """An operator's request to a running job (pause, resume, abort)."""
+    """An operator's request to a running job (pause, resume, abort).
+
+    `who` is the requesting person (user@host as the sender knows it) and `via` the tool that sent
+    it (ctl, foxglove); both are for the record only and decide nothing."""
 
     action: Literal["pause", "resume", "abort"]
     job_id: str = ""
     reason: str = ""
+    who: Annotated[str, Meta(max_length=128)] = ""
+    via: Annotated[str, Meta(max_length=32)] = ""
+
+
+class OperatorEvent(Message, kw_only=True):
+    """What the runtime did with an operator's request or question, as the log and the report show it.
+
+    action: a request (pause, resume, abort), or `confirm` (the runtime asked the operator a
+    question, e.g. whether to continue a resumed job whose strip is not where the log says).
+    outcome: requested (received), paused / resumed / aborting (took effect), ignored (not for
+    this job or not applicable now), accepted / refused (the answer to a question)."""
+
+    job_id: str
+    cycle: Annotated[int, Meta(ge=0)] = 0
+    state: str = ""
+    action: Literal["pause", "resume", "abort", "confirm"]
+    outcome: Literal["requested", "paused", "resumed", "aborting", "ignored", "accepted", "refused"]
+    reason: str = ""
+    who: str = ""
+    via: str = ""
+    question: str = ""
 
 
 # Every type that goes on the bus, by its name (the name travels in the sample's attachment).
@@ -283,6 +316,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         JobEnd,
         RecorderStats,
         Operator,
+        OperatorEvent,
     )
 }
 

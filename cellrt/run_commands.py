@@ -13,7 +13,6 @@ Order, so that bad input moves nothing and a missing device is one clear line:
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -87,7 +86,7 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
 
 def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
          quiet: bool, bus_config: str | None = None) -> int:
-    from cellrt import logtarget, topics
+    from cellrt import jobfile, logtarget, topics, verdict
     from cellrt.cellbus import CellBus
     from cellrt.dryrun import (
         DryRunOptions,
@@ -100,6 +99,7 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
         stop_cell,
     )
     from cellrt.launch import ProcessGroup, start_router
+    from cellrt.progress import Display
     from cellrt.recorder import job_identity
     from cellrt.runtime import Runtime
     from drivers import cellfile
@@ -113,7 +113,8 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     job_id, default_log = job_identity(plan.job.name, "logs")  # one clock reading: the log is named after the job
     log_path = Path(log) if log else default_log
     logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, _size(plan.twin_path)), "--log" if log else "log")
-    say = (lambda line: None) if quiet else (lambda line: sys.stderr.write(f"[{time.monotonic() - t_start:6.1f}s] {line}\n"))
+    display = Display(quiet, t0=t_start)
+    say = display.say
     child_logs = Path(tempfile.mkdtemp(prefix="cellrt-run-"))
     connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
                     cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
@@ -121,7 +122,11 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     bus_file = bus_config or cell.bus_config
     joined = endpoint is not None and bus_file is None
     cell_bus = CellBus.join(cell_id, endpoint) if joined else CellBus.open(cell_id, endpoint, bus_file)
-    with cell_bus, ProcessGroup(child_logs) as group:
+    creds = getattr(cell_bus, "credentials", None)
+    with cell_bus, ProcessGroup(child_logs) as group, jobfile.registered(
+            cell_bus.connect_endpoint, cell_id, plan.job.name, kind="run", log=str(log_path),
+            credentials_dir=str(creds.dir) if creds is not None else None,
+            bus_config=str(bus_file) if bus_file else None) as entry:
         try:
             if not joined:
                 start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
@@ -137,12 +142,15 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
             result = drive(
                 cell_bus.config("runtime"), cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say, job_id=job_id,
-                                    cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)}),
+                                    cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)},
+                                    event=display.event, live=display.live),
+                entry=entry,
             )
         finally:
+            display.close()
             stop_cell(group)
     check_recorder(recorder, log_path, child_logs)
     if result is None:
         return 1
     _summary(result, log_path, time.monotonic() - t_start)
-    return 0 if result.outcome == "done" else 1
+    return verdict.exit_code(result.verdict)

@@ -12,17 +12,19 @@ infeasible plan) stops the arm and faults the job; nothing retries a motion.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cellrt import __version__, cpu_latency, geometry, topics
+from cellrt import __version__, cpu_latency, geometry, topics, verdict
 from cellrt import messages as m
 from cellrt.bus import Bus, LivenessWatch
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
@@ -32,6 +34,7 @@ from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
 from cellrt.plan import Plan
 from cellrt.planning import MpcError
+from cellrt.progress import PassWatch
 from cellrt.recorder_watch import RecorderWatch
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
@@ -63,10 +66,16 @@ class JobResult:
     cycles: list[CycleResult] = field(default_factory=list)
     fault: str = ""
     state_times_s: dict[str, float] = field(default_factory=dict)
+    tolerance_mm: float | None = None
 
     @property
     def final_max_error_mm(self) -> float | None:
         return self.cycles[-1].max_error_mm if self.cycles else None
+
+    @property
+    def verdict(self) -> str | None:
+        """met / not_met / faulted / aborted (cellrt/verdict.py)."""
+        return verdict.judge(self.outcome, self.final_max_error_mm, self.tolerance_mm)
 
 
 class Runtime(CycleModel):
@@ -86,6 +95,8 @@ class Runtime(CycleModel):
         options: dict[str, Any] | None = None,
         resume: ResumePoint | None = None,
         confirm: Callable[[str], bool] | None = None,
+        event: Callable[[str], None] | None = None,
+        live: Callable[[str, bool], None] | None = None,
     ) -> None:
         super().__init__()
         self.plan = plan
@@ -94,6 +105,10 @@ class Runtime(CycleModel):
         self.twin_hash = twin_hash
         self.cell_file = cell_file
         self.progress = progress or (lambda line: None)
+        # Operator requests and decisions as events (not logger lines), and a transient status line
+        # during passes and captures (cellrt/progress.py draws both).
+        self.event = event or self.progress
+        self.live = live
         self.resume_point = resume  # not `resume`: that is the machine's trigger
         if resume is not None:
             job_id = resume.job.job_id  # the same job, continued
@@ -109,12 +124,14 @@ class Runtime(CycleModel):
         self.vicon = ViconClient(self.cmd)
         self.gripper = GripperClient(self.cmd)
         self.ctl = FormingController(plan, twin, self.adapt)
-        self.result = JobResult(self.job_id, "running")
+        self.result = JobResult(self.job_id, "running", tolerance_mm=plan.job.tolerance_mm)
         self._fault_cause = ""
         self._fault_lock = threading.Lock()
         self._pause = threading.Event()
         self._resume = threading.Event()
         self._abort = threading.Event()
+        self._last_request: m.Operator | None = None
+        self._status: PassWatch | None = None
         self._entered = time.monotonic()
         self._prev_state = "idle"
         self.machine = build(self, plan.state_timeouts(), after_state_change="_on_state_change")
@@ -168,10 +185,27 @@ class Runtime(CycleModel):
             cause = f"state {self.timed_out} timed out" if self.timed_out else "fault"
             self._raise_fault(cause, from_machine=True)
 
+    def _operator_event(self, action: str, outcome: str, reason: str = "", who: str = "", via: str = "",
+                        question: str = "") -> None:
+        """Publish (so the recorder logs it) and show what became of an operator request or question."""
+        ev = m.OperatorEvent(job_id=self.job_id, cycle=self.cycle, state=getattr(self, "state", ""), action=action,
+                             outcome=outcome, reason=reason, who=who, via=via, question=question)
+        try:
+            self.bus.publish(topics.RUNTIME_OPERATOR, ev)
+        except Exception as e:  # the record is wanted, but never at the price of the request itself
+            log.error("could not publish the operator event: %s", e)
+        self.event(operator_line(ev))
+
     def _on_operator(self, msg: m.Operator, key: str) -> None:
         if msg.job_id and msg.job_id != self.job_id:
+            self._operator_event(msg.action, "ignored", f"for job {msg.job_id}", msg.who, msg.via)
             return
-        log.info("operator: %s %s", msg.action, msg.reason)
+        if self.result.outcome != "running" or self._abort.is_set():
+            self._operator_event(msg.action, "ignored", "the job is ending", msg.who, msg.via)
+            return
+        self._operator_event(msg.action, "aborting" if msg.action == "abort" else "requested", msg.reason, msg.who,
+                             msg.via)
+        self._last_request = msg
         if msg.action == "pause":
             self._resume.clear()
             self._pause.set()
@@ -237,6 +271,7 @@ class Runtime(CycleModel):
         self.bus.subscribe(f"cell/{self.bus.cell_id}/*/{topics.FAULT_NAME}", m.Fault, self._on_device_fault)
         self._watch = LivenessWatch(self.bus, on_lost=self._on_node_lost)
         self._recorder = RecorderWatch(self.bus)
+        self._status = PassWatch(self.bus, self.live) if self.live is not None else None
         self.bus.declare_alive()
         try:
             self._job()
@@ -256,7 +291,7 @@ class Runtime(CycleModel):
                 self.fault()  # type: ignore[attr-defined]
         except BaseException as e:  # a bug or Ctrl-C: still a safe stop, still a closed log
             self.result.outcome = "aborted" if isinstance(e, KeyboardInterrupt) else "faulted"
-            self._raise_fault(f"{type(e).__name__}: {e}", from_machine=False)
+            self._raise_fault(_reason_of(e), from_machine=False)
             self.result.fault = self._fault_cause
             if self.state not in ("fault", "aborted", "done"):
                 self.fault()  # type: ignore[attr-defined]
@@ -283,6 +318,8 @@ class Runtime(CycleModel):
                 cycles=max(0, len(self.result.cycles) - 1),
                 final_max_error_mm=None if fin is None else float(fin),
                 detail=self.result.fault,
+                verdict=self.result.verdict,
+                tolerance_mm=self.result.tolerance_mm,
             ),
         )
         # Disarm with fresh waits (the job's own waits are cancelled by now).
@@ -311,6 +348,7 @@ class Runtime(CycleModel):
                 cell_id=self.bus.cell_id,
                 software_version=__version__,
                 plan_toml=self.plan.text,
+                plan_path=str(Path(self.plan.path).resolve()) if self.plan.path else "",
                 cell_file=self.cell_file,
                 twin_hash=self.twin_hash,
                 twin_path=str(self.plan.twin_path.resolve()),
@@ -341,11 +379,17 @@ class Runtime(CycleModel):
             self._check()
             self.ctl.begin_cycle()  # from here on every transition belongs to the cycle being formed
             if self._pause.is_set():
+                req = self._last_request
                 self.pause()  # type: ignore[attr-defined]
+                self._operator_event("pause", "paused", req.reason if req else "", req.who if req else "",
+                                     req.via if req else "")
                 self.progress("paused: waiting for `cellrt ctl resume` (or abort)")
                 self._resume.wait()
                 self._check()
                 self.resume()  # type: ignore[attr-defined]
+                req = self._last_request
+                self._operator_event("resume", "resumed", req.reason if req else "", req.who if req else "",
+                                     req.via if req else "")
             else:
                 self.planned()  # type: ignore[attr-defined]
             self._motion()
@@ -387,10 +431,13 @@ class Runtime(CycleModel):
         off = float(np.max(np.abs(self.ctl.x - expected)))
         limit = self.plan.motion.resync_limit_mm
         self.progress(f"re-sync: the strip is {off:.2f} mm from {what} (limit {limit} mm)")
-        if off > limit and not self.confirm(
-            f"the strip is {off:.2f} mm from {what} (limit {limit} mm): continue the job anyway?"
-        ):
-            raise JobFault(f"resume: the strip is {off:.2f} mm from {what} (limit {limit} mm); not continuing")
+        if off > limit:
+            question = f"the strip is {off:.2f} mm from {what} (limit {limit} mm): continue the job anyway?"
+            yes = self.confirm(question)
+            self._operator_event("confirm", "accepted" if yes else "refused", getattr(self.confirm, "how", ""),
+                                 getattr(self.confirm, "who", ""), getattr(self.confirm, "via", ""), question)
+            if not yes:
+                raise JobFault(f"resume: the strip is {off:.2f} mm from {what} (limit {limit} mm); not continuing")
         if full:
             self.captured()  # type: ignore[attr-defined]
             self._update()
@@ -398,6 +445,22 @@ class Runtime(CycleModel):
         else:
             # The strip as it is now is the state to plan from; the cycle count stays.
             self.captured_initial()  # type: ignore[attr-defined]
+
+    @contextlib.contextmanager
+    def _watching(self, what: str, *args: Any) -> Iterator[None]:
+        """The live status of a pass or capture while it runs (nothing when no one watches)."""
+        st = self._status
+        if st is None:
+            yield
+            return
+        if what == "pass":
+            st.begin_pass(self.cycle, *args)
+        else:
+            st.begin_capture(self.cycle, *args)
+        try:
+            yield
+        finally:
+            st.end()
 
     def _device_timeout(self, state: str) -> float:
         """A device call's deadline: a little past its state's own timeout, so that when a state runs
@@ -424,7 +487,8 @@ class Runtime(CycleModel):
 
     def _capture(self) -> None:
         t = self._device_timeout("capture")
-        snap = self.vicon.capture(self.plan.motion.capture_frames, timeout_s=t)
+        with self._watching("capture", self.plan.motion.capture_frames):
+            snap = self.vicon.capture(self.plan.motion.capture_frames, timeout_s=t)
         self._check()
         self._measured(snap)
 
@@ -498,11 +562,13 @@ class Runtime(CycleModel):
         self.bus.publish(topics.ARM_TOOLPATH, tp)
         limit = self.plan.motion.force_limit_n
         self._before_motion()
-        self.arm.run_toolpath(tp, self._device_timeout("stream"), limit, "forward")
+        with self._watching("pass", "forward", tp, limit):
+            self.arm.run_toolpath(tp, self._device_timeout("stream"), limit, "forward")
         self._check()
         self.streamed()  # type: ignore[attr-defined]
         self._before_motion()
-        self.arm.run_toolpath(tp, self._device_timeout("return"), limit, "return")
+        with self._watching("pass", "return", tp, limit):
+            self.arm.run_toolpath(tp, self._device_timeout("return"), limit, "return")
         self._check()
         self.returned()  # type: ignore[attr-defined]
         self._before_motion()
@@ -549,6 +615,24 @@ class Runtime(CycleModel):
                 predicted_mm=predicted, max_error_mm=err, rls_updated=updated, solve_ms=rec.solve_ms,
             ),
         )
+
+
+def _reason_of(e: BaseException) -> str:
+    """A fault's cause, never empty: Ctrl-C has no message of its own."""
+    if isinstance(e, KeyboardInterrupt):
+        return "interrupted by the operator (Ctrl-C)"
+    text = str(e)
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def operator_line(ev: m.OperatorEvent) -> str:
+    """An operator event as the progress output and the audit say it."""
+    by = " by " + ev.who if ev.who else ""
+    via = f" via {ev.via}" if ev.via else ""
+    why = f": {ev.reason}" if ev.reason else ""
+    if ev.action == "confirm":
+        return f"operator: {ev.question} -> {ev.outcome}{by}{via}{why}"
+    return f"operator: {ev.action} {ev.outcome}{by}{via} (cycle {ev.cycle}, {ev.state or '?'}){why}"
 
 
 def _wake_request() -> int | str:

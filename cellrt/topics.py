@@ -61,6 +61,7 @@ RUNTIME_JOB = Topic(RUNTIME, "job", m.JobMetadata, "what the job runs with", max
 RUNTIME_JOB_END = Topic(RUNTIME, "job_end", m.JobEnd, "how the job ended")
 RUNTIME_COMMAND = Topic(RUNTIME, "command", m.Command, "every command the runtime sent")
 RUNTIME_REPLY = Topic(RUNTIME, "reply", m.Reply, "every reply the runtime got")
+RUNTIME_OPERATOR = Topic(RUNTIME, "operator", m.OperatorEvent, "what the runtime did with each operator request or question")
 RECORDER_STATS = Topic(RECORDER, "stats", m.RecorderStats, "what the recorder wrote and dropped")
 OPERATOR_REQUEST = Topic(OPERATOR, "request", m.Operator, "pause / resume / abort")
 # Faults are published by whichever node detects them, under its own name.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -85,15 +86,25 @@ def up(endpoint: str | None, cell_id: str, plan_path: str | None, seed: int, spe
         from fakes.plant import PlantParams
 
         PlantParams.from_dict(params, f"{plan.path}: fake")
-    with CellBus.open(cell_id, endpoint, bus_config) as cell_bus, terminate_on_signals() as stop, \
-            ProcessGroup(log_dir) as group:
-        start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
-        start(group, FakeCellConfig(cell_bus.connect_endpoint, cell_id, params, seed, 0, speed, z_limits,
-                                    cell_bus=cell_bus))
-        how = f"cell file {bus_config}" if bus_config else f"credentials in {cell_bus.credentials.dir}"
-        print(f"fake cell {cell_id} up on {cell_bus.endpoint} ({how}; Ctrl-C to stop)", flush=True)
-        while not stop.wait(0.5):
-            dead = group.dead()
-            if dead:
-                raise CellrtError(f"{dead[0].name} exited: {group.tail(dead[0])}")
+    from cellrt import jobfile
+
+    t0 = time.monotonic()
+    try:
+        with CellBus.open(cell_id, endpoint, bus_config) as cell_bus, terminate_on_signals() as stop, \
+                ProcessGroup(log_dir) as group, jobfile.registered(
+                    cell_bus.connect_endpoint, cell_id, "", kind="fake-cell",
+                    credentials_dir=str(cell_bus.credentials.dir) if cell_bus.credentials is not None else None,
+                    bus_config=str(bus_config) if bus_config else None):
+            start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
+            start(group, FakeCellConfig(cell_bus.connect_endpoint, cell_id, params, seed, 0, speed, z_limits,
+                                        cell_bus=cell_bus))
+            how = f"cell file {bus_config}" if bus_config else f"credentials in {cell_bus.credentials.dir}"
+            print(f"fake cell {cell_id} up on {cell_bus.endpoint} ({how}; Ctrl-C to stop)", flush=True)
+            while not stop.wait(0.5):
+                dead = group.dead()
+                if dead:
+                    raise CellrtError(f"{dead[0].name} exited: {group.tail(dead[0])}")
+    finally:
+        # Said after the processes are gone (the group has stopped them), whatever ended it.
+        print(f"fake cell {cell_id} stopped after {time.monotonic() - t0:.0f} s; its processes have exited", flush=True)
     return 0

@@ -31,6 +31,7 @@ is parsed with tomllib (`cellrt.plan.loads`).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from typing import Any
 import msgspec
 
 from cellrt import messages as m
+from cellrt import verdict as verdicts
 from cellrt.errors import BadInput
 from cellrt.logread import MCAP_MAGIC, LogState, iter_log, open_regular
 from cellrt.machine import CYCLE_STATES, TERMINAL, check_sequence
@@ -50,7 +52,7 @@ _DECODED: dict[str, type[m.Message]] = {
     cls.__name__: cls
     for cls in (
         m.JobMetadata, m.StateTransition, m.CycleRecord, m.TwinPrediction, m.PlanResult,
-        m.RlsUpdate, m.Fault, m.JobEnd, m.RecorderStats, m.Snapshot, m.Toolpath,
+        m.RlsUpdate, m.Fault, m.JobEnd, m.RecorderStats, m.Snapshot, m.Toolpath, m.Operator, m.OperatorEvent,
     )
 }
 _TOPIC_SUFFIX = {"Snapshot": "/runtime/measured", "Toolpath": "/arm/toolpath"}
@@ -94,6 +96,8 @@ class JobLog:
     rls: dict[int, m.RlsUpdate] = field(default_factory=dict)
     toolpaths: dict[int, m.Toolpath] = field(default_factory=dict)
     faults: list[m.Fault] = field(default_factory=list)
+    operator_requests: list[m.Operator] = field(default_factory=list)  # as sent (ctl, the live view)
+    operator_events: list[m.OperatorEvent] = field(default_factory=list)  # what the runtime did with them
     job_end: m.JobEnd | None = None
     job_ends: list[m.JobEnd] = field(default_factory=list)
     job_metadata_count: int = 0
@@ -235,6 +239,10 @@ def _keep(log: JobLog, obj: m.Message, raw: bytes) -> None:
         log.toolpaths[obj.cycle] = obj
     elif isinstance(obj, m.Fault):
         log.faults.append(obj)
+    elif isinstance(obj, m.OperatorEvent):
+        log.operator_events.append(obj)
+    elif isinstance(obj, m.Operator):
+        log.operator_requests.append(obj)
     elif isinstance(obj, m.JobEnd):
         log.job_ends.append(obj)
         log.job_end = obj if log.job_end is None else log.job_end  # a second one is a problem, not the answer
@@ -517,6 +525,12 @@ def summarise(log: JobLog) -> dict[str, Any]:
     final = log.job_end.final_max_error_mm if log.job_end and log.job_end.final_max_error_mm is not None else (
         forming[-1].max_error_mm if forming else (initial.max_error_mm if initial else None))
     job = log.job
+    tolerance = plan.job.tolerance_mm if plan is not None else None
+    end = log.job_end
+    if end is not None and end.tolerance_mm is not None:
+        tolerance = end.tolerance_mm  # what the runtime judged by
+    judged = end.verdict if end is not None and end.verdict is not None else (
+        verdicts.judge(end.outcome, final, tolerance) if end is not None else None)
     return {
         "file": str(log.path),
         "size_bytes": log.size_bytes,
@@ -525,6 +539,11 @@ def summarise(log: JobLog) -> dict[str, Any]:
             "software_version": job.software_version, "twin_hash": job.twin_hash, "twin_path": job.twin_path,
             "resumed_from": job.resumed_from,
             "adapt": getattr(job, "adapt", None) if "adapt" in log.job_keys else None,
+            "started_ns": job.stamp_ns,
+            "plan_path": job.plan_path,
+            "plan_sha256": hashlib.sha256(job.plan_toml.encode()).hexdigest() if job.plan_toml else "",
+            "seed": job.options.get("seed"),
+            "options": dict(job.options),
         },
         "plan": _plan_dict(plan),
         # A damaged chunk is never part of a whole log, whatever else the file says.
@@ -536,6 +555,14 @@ def summarise(log: JobLog) -> dict[str, Any]:
         "truncated": bool(log.state.truncated),
         "truncation": _truncation(log),
         "outcome": log.job_end.outcome if log.job_end else None,
+        # met / not_met / faulted / aborted; None when the job's end is not in the log (cut off)
+        "verdict": judged,
+        "verdict_source": None if end is None else ("job end" if end.verdict is not None else "derived from the plan"),
+        "tolerance_mm": tolerance,
+        "tolerance_met": verdicts.tolerance_met(final, tolerance),
+        "operator_events": [_operator_row(e) for e in log.operator_events],
+        "operator_requests": [{"action": r.action, "job_id": r.job_id, "reason": r.reason, "who": r.who, "via": r.via,
+                               "stamp_ns": r.stamp_ns} for r in log.operator_requests],
         "faults": [{"node": f.node, "state": f.state, "cause": f.cause, "detail": f.detail,
                     "severity": f.severity, "stamp_ns": f.stamp_ns} for f in log.faults],
         "state_sequence_valid": not states,
@@ -555,6 +582,21 @@ def summarise(log: JobLog) -> dict[str, Any]:
         "channels": dict(sorted(log.channel_counts.items())),
         "attachments": [{"name": n, "media_type": t, "bytes": s} for n, t, s in log.state.attachments],
     }
+
+
+def _operator_row(e: m.OperatorEvent) -> dict[str, Any]:
+    return {"action": e.action, "outcome": e.outcome, "cycle": e.cycle, "state": e.state, "reason": e.reason,
+            "who": e.who, "via": e.via, "question": e.question, "stamp_ns": e.stamp_ns}
+
+
+def operator_text(e: dict[str, Any]) -> str:
+    """One operator event as a sentence (the text summary and the report)."""
+    by = f" by {e['who']}" if e["who"] else ""
+    via = f" via {e['via']}" if e["via"] else ""
+    why = f": {e['reason']}" if e["reason"] else ""
+    if e["action"] == "confirm":
+        return f"cycle {e['cycle']}: asked \"{e['question']}\" -> {e['outcome']}{by}{via}{why}"
+    return f"cycle {e['cycle']} ({e['state'] or '?'}): {e['action']} -> {e['outcome']}{by}{via}{why}"
 
 
 def _plan_dict(plan: Any) -> dict[str, Any] | None:
@@ -621,6 +663,7 @@ def format_text(s: dict[str, Any]) -> str:
             f"{plan['tolerance_mm']} mm, envelope [{plan['envelope_mm'][0]}, {plan['envelope_mm'][1]}] mm")
     out = s["outcome"] or "(no end record)"
     add(f"outcome   {out}; {len(s['cycles'])} cycles; final max |x - r| {_fmt(s['final_max_error_mm'])} mm")
+    add(f"verdict   {verdicts.describe(s['verdict'], s['final_max_error_mm'], s['tolerance_mm'])}")
     add("")
     add(f"{'cycle':>5}  {'max|x-r| mm':>11}  {'max|x-pred| mm':>14}  {'RLS update':<17} {'solve ms':>8}")
     if s["initial"]:
@@ -639,13 +682,17 @@ def format_text(s: dict[str, Any]) -> str:
             + (f" ({f['detail']})" if f["detail"] else "") for f in s["faults"]))
     else:
         add("faults    none")
+    ops = s["operator_events"]
+    add(f"operator  {len(ops)} event{'s' if len(ops) != 1 else ''}" if ops else "operator  no requests")
+    for e in ops:
+        add(f"            {operator_text(e)}")
     times = ", ".join(f"{k} {v:.2f} s" for k, v in s["state_times_s"].items() if v >= 0.005)
     add(f"states    {times or '-'}")
     r = s["recorder"]
     add("recorder  " + ("(no counts in the log)" if r is None else
                          f"received {r['received']}, written {r['written']}, dropped {r['dropped']} ({r['source']})"))
     add("")
-    add(f"verdict   {verdict(s)}")
+    add(f"log check {verdict(s)}")
     checks = [
         ("file", "closed cleanly" if s["complete"] else ("cut off: " + (s["truncation"] or {}).get("reason", "")
                                                        if s["truncated"] else "closed, job end missing")),

@@ -40,6 +40,8 @@ def register(sub) -> None:
     add_bus_args(p)
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1, loopback only)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765, Foxglove's)")
+    p.add_argument("--operator", action="store_true",
+                   help="join as the operator and offer pause, resume, abort and confirm as Foxglove services")
     p.set_defaults(handler="cellrt.audit_commands:live_main")
 
 
@@ -88,6 +90,6 @@ def export_main(args: argparse.Namespace) -> int:
 
 
 def live_main(args: argparse.Namespace) -> int:
-    from cellrt import export
+    from cellrt import live
 
-    return export.live(args)
+    return live.live(args)

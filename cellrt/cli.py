@@ -97,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"cellrt {args.command}: error: {e}\n")
         return e.exit_code
     except KeyboardInterrupt:
-        sys.stderr.write(f"cellrt {args.command}: interrupted\n")
+        sys.stderr.write(f"cellrt {args.command}: interrupted by the operator (Ctrl-C)\n")
         return 130
 
 

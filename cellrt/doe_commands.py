@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-DEFAULT_PLAN = "plans/doe.toml"
+# Defaults under logs/ (ignored by git): a design made with another seed must never overwrite the
+# shipped plans/doe.toml by accident; `--out plans/doe.toml` regenerates it on purpose.
+DEFAULT_PLAN = "logs/doe-seed{seed}.toml"
 DEFAULT_NPZ = "doe.npz"
 
 
@@ -14,14 +16,15 @@ def register(sub) -> None:
         "doe",
         help="write the design of experiments as a plan (or --simulate it on the fake plant)",
         description="20 base toolpaths (16 down, 4 up) combined 6 at a time by Latin hypercube "
-        "sampling into 80 sequences. Without --simulate: a TOML plan (default plans/doe.toml). "
+        "sampling into 80 sequences. Without --simulate: a TOML plan (default logs/doe-seed<SEED>.toml; "
+        "the shipped plans/doe.toml is seed 0). "
         "With --simulate: run every sequence on its own coupon of the surrogate plant and "
         "write the training set as NPZ (X: parts x 7 x 8 mm, U: parts x 6 x 20 mm).",
     )
     p.add_argument(
         "--out",
         metavar="FILE",
-        help=f"output file (default {DEFAULT_PLAN}, or {DEFAULT_NPZ} with --simulate)",
+        help=f"output file (default {DEFAULT_PLAN.replace('{seed}', '<SEED>')}, or {DEFAULT_NPZ} with --simulate)",
     )
     p.add_argument(
         "--seed",
@@ -68,7 +71,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.simulate:
         if args.fake:
             raise BadInput("--fake", "only meaningful with --simulate")
-        path = doe.write_plan(d, args.out or DEFAULT_PLAN)
+        path = doe.write_plan(d, args.out or DEFAULT_PLAN.format(seed=args.seed))
         sys.stderr.write(f"cellrt doe: wrote {path} ({d.parts} sequences x {d.cycles} cycles)\n")
         return 0
     out = args.out or DEFAULT_NPZ

@@ -45,6 +45,7 @@ class DryRunOptions:
     accept_mismatch: bool = False  # resume even if the re-sync finds the strip elsewhere
     accept_integrity_problems: bool = False  # resume from a log that fails the audit's checks
     bus_config: str | None = None  # a cell file (TLS, mTLS, ACL); default: a loopback bus with fresh credentials
+    confirm_wait_s: float = 0.0  # no terminal: how long to wait for an answer over the bus (cellrt live)
 
 
 @dataclass
@@ -197,7 +198,7 @@ def _run_job(opts: DryRunOptions):
                 cell_bus.config("runtime"), cell_id, say,
                 lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
                                     options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text,
-                                    event=display.event, live=display.live),
+                                    event=display.event, live=display.live, confirm_wait_s=opts.confirm_wait_s),
                 f", seed {prep.seed}", entry,
             )
         finally:
@@ -210,7 +211,7 @@ def _run_job(opts: DryRunOptions):
     wall = time.monotonic() - t_start
     if result is None:
         return 1, None, log_path, wall
-    return verdict.exit_code(result.verdict), result, log_path, wall
+    return verdict.exit_code(result.verdict, result.outcome), result, log_path, wall
 
 
 def recorder_job_args(plan: planlib.Plan, job_id: str) -> list[str]:
@@ -285,6 +286,8 @@ class _Confirm:
         self.who = operator_identity()
         self.via = "terminal"
         self.how = ""
+        # False: nobody here to ask, so the runtime may ask over the bus instead.
+        self.interactive = accept or sys.stdin.isatty()
 
     def __call__(self, question: str) -> bool:
         if self.accept:

@@ -13,7 +13,8 @@ Foxglove: besides one channel per bus key with the message's own jsonschema (wha
 recorder writes), state transitions, faults, RLS updates and job ends also go on
 `cell/<id>/foxglove/log` as `foxglove.Log`, and the measured strip (markers, edges and
 midline in the coupon frame, metres) on `cell/<id>/foxglove/strip` as `foxglove.SceneUpdate`,
-so the strip can be watched in 3D. The same mapping feeds the recorder and `cellrt live`.
+so the strip can be watched in 3D (with the job's target, from its plan, beside it); operator events
+also go to the log channel. The same mapping feeds the recorder and `cellrt live`.
 """
 
 from __future__ import annotations
@@ -26,10 +27,9 @@ from typing import TYPE_CHECKING, Any
 
 from cellrt import messages as m
 from cellrt import topics
-from cellrt.errors import BadInput, CellrtError
+from cellrt.errors import BadInput
 
 if TYPE_CHECKING:
-    import argparse
 
     from cellrt.twin.dataset import Dataset
 
@@ -249,8 +249,10 @@ def _spheres(points_mm: Any, color: dict[str, float], size_m: float) -> list[dic
 
 
 def strip_entities(markers: Sequence[m.Marker], ns: int, entity_id: str, label: str,
-                   deflection_mm: Sequence[float] | None = None) -> list[dict[str, Any]]:
-    """The strip in the coupon frame: markers (spheres), both edges and the midline (lines).
+                   deflection_mm: Sequence[float] | None = None,
+                   target_mm: Sequence[float] | None = None) -> list[dict[str, Any]]:
+    """The strip in the coupon frame: markers (spheres), both edges and the midline (lines), and
+    the job's target (a green line along the same midline, at the target's deflection).
 
     [] when the markers make no coupon frame (occluded reference markers)."""
     import numpy as np
@@ -267,6 +269,10 @@ def strip_entities(markers: Sequence[m.Marker], ns: int, entity_id: str, label: 
     if deflection_mm is not None:
         midline[:, 2] = np.asarray(deflection_mm, dtype=float)
     lines = [_line(midline, _rgba(1.0, 0.45, 0.0), 0.004)]
+    if target_mm is not None and len(target_mm) == len(midline):
+        target = mid.points_mm.copy()
+        target[:, 2] = np.asarray(target_mm, dtype=float)
+        lines.append(_line(target, _rgba(0.1, 0.8, 0.2), 0.003))
     for edge in (mid.left_mm, mid.right_mm):
         ok = edge[np.isfinite(edge[:, 0])]
         if len(ok) >= 2:
@@ -289,6 +295,7 @@ class FoxgloveMapper:
     def __init__(self, scene_period_s: float = 0.1) -> None:
         self.scene_period_ns = int(scene_period_s * 1e9)
         self._next_scene_ns = 0
+        self.target_mm: list[float] | None = None  # the running job's target, from its plan
 
     def map(self, key: str, type_name: str, payload: bytes, recv_ns: int) -> list[FoxgloveMessage]:
         parts = key.split("/")
@@ -299,7 +306,8 @@ class FoxgloveMapper:
             if recv_ns < self._next_scene_ns:
                 return []
             self._next_scene_ns = recv_ns + self.scene_period_ns
-        elif type_name not in ("StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot"):
+        elif type_name not in ("StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "OperatorEvent",
+                               "JobMetadata"):
             return []
         if type_name == "Snapshot" and not key.endswith("/runtime/measured"):
             return []
@@ -308,11 +316,29 @@ class FoxgloveMapper:
             msg = m.decode(payload, cls, where=key)
         except BadInput:
             return []
-        return _messages_for(cell, msg)
+        if isinstance(msg, m.JobMetadata):
+            self.target_mm = _target_of(msg)
+            return []
+        return _messages_for(cell, msg, self.target_mm)
 
 
-def _messages_for(cell: str, msg: m.Message) -> list[FoxgloveMessage]:
+def _target_of(job: m.JobMetadata) -> list[float] | None:
+    """The target deflection of the job's stored plan (parsed as TOML, never executed)."""
+    from cellrt import plan as planlib
+
+    try:
+        plan = planlib.loads(job.plan_toml, where="JobMetadata.plan_toml")
+    except BadInput:
+        return None
+    return list(plan.target.deflection_mm) if plan.target.deflection_mm else None
+
+
+def _messages_for(cell: str, msg: m.Message, target_mm: list[float] | None = None) -> list[FoxgloveMessage]:
     ns = msg.stamp_ns
+    if isinstance(msg, m.OperatorEvent):
+        from cellrt.progress import operator_line
+
+        return [_log(cell, ns, WARNING, topics.OPERATOR, operator_line(msg))]
     if isinstance(msg, m.StateTransition):
         level = ERROR if msg.dest == "fault" else WARNING if msg.dest in ("paused", "aborted") else INFO
         return [_log(cell, ns, level, topics.RUNTIME, f"cycle {msg.cycle}: {msg.source} -> {msg.dest} "
@@ -328,11 +354,11 @@ def _messages_for(cell: str, msg: m.Message) -> list[FoxgloveMessage]:
         return [_log(cell, ns, INFO if msg.outcome == "done" else ERROR, topics.RUNTIME,
                      f"job {msg.job_id} {msg.outcome} after {msg.cycles} cycles{fin}" + (f": {msg.detail}" if msg.detail else ""))]
     if isinstance(msg, m.Snapshot):
-        ents = strip_entities(msg.markers, ns, "strip", f"cycle {msg.cycle}", msg.deflection_mm)
+        ents = strip_entities(msg.markers, ns, "strip", f"cycle {msg.cycle}", msg.deflection_mm, target_mm)
         ents += strip_entities(msg.markers, ns, f"cycle-{msg.cycle}", f"cycle {msg.cycle}", msg.deflection_mm)
         return [_scene(cell, ents)] if ents else []
     if isinstance(msg, m.MarkerFrame):
-        ents = strip_entities(msg.markers, ns, "strip", f"frame {msg.frame_number}")
+        ents = strip_entities(msg.markers, ns, "strip", f"frame {msg.frame_number}", target_mm=target_mm)
         return [_scene(cell, ents)] if ents else []
     return []
 
@@ -348,63 +374,3 @@ TWIN_ATTACHMENT = "twin.npz"
 TWIN_ATTACH_MAX_BYTES = 5 * 1024 * 1024
 
 
-# --- the live bridge ------------------------------------------------------------------------
-
-
-class LiveBridge:
-    """Bus samples -> Foxglove channels: the log's channels and schemas, plus the extras."""
-
-    def __init__(self, foxglove: Any, context: Any = None) -> None:
-        self._fg = foxglove
-        self._context = context
-        self._channels: dict[tuple[str, str], Any] = {}
-        self.mapper = FoxgloveMapper()
-        self.forwarded = 0
-
-    def _channel(self, spec: ChannelSpec) -> Any:
-        ch = self._channels.get((spec.topic, spec.schema_name))
-        if ch is None:
-            schema = self._fg.Schema(name=spec.schema_name, encoding="jsonschema", data=spec.schema)
-            ch = self._fg.Channel(spec.topic, schema=schema, message_encoding=spec.message_encoding, context=self._context)
-            self._channels[(spec.topic, spec.schema_name)] = ch
-        return ch
-
-    def on_sample(self, r: Any) -> None:
-        type_name = r.type_name or getattr(topics.type_for_key(r.key), "__name__", "Unknown")
-        self._channel(channel_spec(r.key, type_name)).log(r.payload, log_time=r.recv_ns)
-        for fm in self.mapper.map(r.key, type_name, r.payload, r.recv_ns):
-            self._channel(channel_spec(fm.topic, fm.schema_name)).log(fm.data, log_time=r.recv_ns)
-        self.forwarded += 1
-
-
-def live(args: argparse.Namespace) -> int:
-    """`cellrt live`: serve the cell's bus to Foxglove until Ctrl-C / SIGTERM."""
-    import sys
-
-    try:
-        import foxglove
-    except ImportError:
-        raise CellrtError("needs foxglove-sdk, which is not installed: pip install 'cellrt[live]'") from None
-    from cellrt.bus import Bus, terminate_on_signals
-    from cellrt.bus_commands import bus_config
-
-    if not 0 <= args.port <= 65535:
-        raise BadInput("--port", f"{args.port} is not a port number")
-    config = bus_config(args, node="viewer")
-    config.to_zenoh("live")  # a config it cannot honour is bad input before anything is served
-    bridge = LiveBridge(foxglove)
-    try:
-        server = foxglove.start_server(name=f"cellrt {args.cell_id}", host=args.host, port=args.port)
-    except Exception as e:  # the SDK raises its own error types (address in use, bad host)
-        raise CellrtError(f"cannot serve on {args.host}:{args.port}: {e}") from None
-    try:
-        with terminate_on_signals() as stop, Bus(config, args.cell_id, "live") as bus:
-            bus.subscribe_raw(topics.cell_root(args.cell_id), bridge.on_sample)
-            sys.stderr.write(f"cellrt live: serving cell {args.cell_id} on ws://{args.host}:{server.port} "
-                             "(open it in Foxglove: Open connection > Foxglove WebSocket)\n")
-            sys.stderr.flush()
-            stop.wait()
-    finally:
-        server.stop()
-    sys.stderr.write(f"cellrt live: stopped after {bridge.forwarded} samples\n")
-    return 0

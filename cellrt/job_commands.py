@@ -30,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--accept-mismatch", action="store_true", help="continue even if the re-sync finds the strip elsewhere")
     p.add_argument("--accept-integrity-problems", action="store_true",
                    help="resume even from a log that fails `cellrt audit`'s checks (damaged, forged, inconsistent)")
+    p.add_argument("--confirm-wait", type=float, default=0.0, metavar="S",
+                   help="without a terminal, wait up to S s for the operator's answer from `cellrt live --operator` "
+                        "(default 0: refuse at once)")
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
@@ -75,6 +78,16 @@ def check_speed(speed: float) -> float:
     return speed
 
 
+def _check_wait(seconds: float) -> float:
+    import math
+
+    from cellrt.errors import BadInput
+
+    if not math.isfinite(seconds) or not 0.0 <= seconds <= 3600.0:
+        raise BadInput("--confirm-wait", f"expected seconds from 0 to 3600, got {seconds:g}")
+    return seconds
+
+
 def dry_run_main(args: argparse.Namespace) -> int:
     from cellrt.dryrun import DryRunOptions, dry_run
 
@@ -102,7 +115,7 @@ def resume_main(args: argparse.Namespace) -> int:
         DryRunOptions(
             plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet, bus_config=args.bus_config,
             resume_log=args.log, accept_mismatch=args.accept_mismatch,
-            accept_integrity_problems=args.accept_integrity_problems,
+            accept_integrity_problems=args.accept_integrity_problems, confirm_wait_s=_check_wait(args.confirm_wait),
         )
     )
 
@@ -126,8 +139,9 @@ def ctl_main(args: argparse.Namespace) -> int:
 
     from cellrt import messages as m
     from cellrt import topics
-    from cellrt.bus import Bus
+    from cellrt.bus import Bus, BusError
     from cellrt.bus_commands import bus_config
+    from cellrt.errors import CellrtError
     from cellrt.jobfile import operator_identity
 
     where = ""
@@ -142,7 +156,12 @@ def ctl_main(args: argparse.Namespace) -> int:
     cell_id = args.cell_id = args.cell_id or "cell1"
     # The operator's identity: --bus-config, else the running cell's own credentials (found in this
     # user's runtime directory: docs/security.md), else a plain session (a router without auth).
-    with Bus(bus_config(args, node=topics.OPERATOR), cell_id, topics.OPERATOR) as bus:
+    bus = Bus(bus_config(args, node=topics.OPERATOR), cell_id, topics.OPERATOR)
+    try:
+        bus.open()
+    except BusError as e:
+        raise CellrtError(f"{e}{where}") from None
+    with bus:
         if topics.RUNTIME not in bus.alive_nodes():
             sys.stderr.write(f"cellrt ctl: no job is running on cell {cell_id}{where}\n")
             return 1

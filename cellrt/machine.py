@@ -127,17 +127,13 @@ def check_sequence(states: list[str]) -> tuple[bool, str]:
     return True, ""
 
 
-def draw(path: str | Path) -> Path:
-    """Render the diagram with graphviz (the `dot` program must be installed)."""
-    if shutil.which("dot") is None:
-        # transitions would silently write Mermaid text instead: refuse, say what is missing.
-        raise CellrtError("graphviz's `dot` is not installed (Debian: apt-get install graphviz)")
+DIAGRAM_DOT = "docs/cycle.dot"  # the diagram's source as shipped; tests/test_machine.py keeps it current
+
+
+def dot_source() -> str:
+    """The diagram as graphviz DOT: top to bottom (so it fits a page's width), one edge per transition."""
     from transitions.extensions import GraphMachine
 
-    p = Path(path)
-    fmt = p.suffix.lstrip(".") or "png"
-    if fmt not in ("png", "svg", "pdf"):
-        raise BadInput(str(p), "the diagram file must end in .png, .svg or .pdf")
     class _Drawn:
         pass
 
@@ -146,7 +142,7 @@ def draw(path: str | Path) -> Path:
     anywhere = "any state"
     drawn = [list(tr) for tr in TRANSITIONS if not isinstance(tr[1], list)]
     drawn += [[tr[0], anywhere, tr[2]] for tr in TRANSITIONS if isinstance(tr[1], list)]
-    GraphMachine(
+    gm = GraphMachine(
         model=model,
         states=[*STATES, anywhere],
         transitions=drawn,
@@ -156,5 +152,28 @@ def draw(path: str | Path) -> Path:
         title="cellrt forming cycle",
         show_conditions=False,
     )
-    model.get_graph().draw(str(p), format=fmt, prog="dot")  # type: ignore[attr-defined]
+    gm.machine_attributes = dict(gm.machine_attributes, rankdir="TB", nodesep="0.25", ranksep="0.3",
+                                 fontsize="12", size="10,14")
+    return model.get_graph().source  # type: ignore[attr-defined]
+
+
+def draw(path: str | Path) -> Path:
+    """Render the diagram with graphviz (the `dot` program must be installed); a .png also gets its
+    DOT source beside it (`cycle.dot` for `cycle.png`), which is what the docs' copy is checked by."""
+    import subprocess
+
+    if shutil.which("dot") is None:
+        # transitions would silently write Mermaid text instead: refuse, say what is missing.
+        raise CellrtError("graphviz's `dot` is not installed (Debian: apt-get install graphviz)")
+    p = Path(path)
+    fmt = p.suffix.lstrip(".") or "png"
+    if fmt not in ("png", "svg", "pdf"):
+        raise BadInput(str(p), "the diagram file must end in .png, .svg or .pdf")
+    src = dot_source()
+    r = subprocess.run(["dot", f"-T{fmt}", "-Gdpi=96", "-o", str(p)], input=src.encode(), capture_output=True,
+                       timeout=60)
+    if r.returncode != 0:
+        raise CellrtError(f"dot failed: {r.stderr.decode(errors='replace').strip()[:300]}")
+    if fmt == "png":
+        p.with_suffix(".dot").write_text(src)
     return p

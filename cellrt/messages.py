@@ -263,16 +263,17 @@ class RecorderStats(Message, kw_only=True):
 
 
 class Operator(Message, kw_only=True):
-    """An operator's request to a running job (pause, resume, abort).
+    """An operator's request to a running job (pause, resume, abort), or an answer (confirm).
 
     `who` is the requesting person (user@host as the sender knows it) and `via` the tool that sent
     it (ctl, foxglove); both are for the record only and decide nothing."""
 
-    action: Literal["pause", "resume", "abort"]
+    action: Literal["pause", "resume", "abort", "confirm"]
     job_id: str = ""
     reason: str = ""
     who: Annotated[str, Meta(max_length=128)] = ""
     via: Annotated[str, Meta(max_length=32)] = ""
+    answer: bool | None = None  # confirm: the answer to the question the runtime asked
 
 
 class OperatorEvent(Message, kw_only=True):
@@ -281,13 +282,14 @@ class OperatorEvent(Message, kw_only=True):
     action: a request (pause, resume, abort), or `confirm` (the runtime asked the operator a
     question, e.g. whether to continue a resumed job whose strip is not where the log says).
     outcome: requested (received), paused / resumed / aborting (took effect), ignored (not for
-    this job or not applicable now), accepted / refused (the answer to a question)."""
+    this job or not applicable now), asked (a question waits for an answer on the bus), accepted /
+    refused (the answer to a question)."""
 
     job_id: str
     cycle: Annotated[int, Meta(ge=0)] = 0
     state: str = ""
     action: Literal["pause", "resume", "abort", "confirm"]
-    outcome: Literal["requested", "paused", "resumed", "aborting", "ignored", "accepted", "refused"]
+    outcome: Literal["requested", "paused", "resumed", "aborting", "ignored", "asked", "accepted", "refused"]
     reason: str = ""
     who: str = ""
     via: str = ""

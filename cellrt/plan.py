@@ -181,7 +181,46 @@ def convert(raw: Any, cls: type[T], where: str) -> T:
         return msgspec.convert(raw, cls)
     except msgspec.ValidationError as e:
         problem, key = _key_path(str(e))
+        if problem == "unknown key" and key:
+            problem += _did_you_mean(cls, key)
         raise BadInput(f"{where}: {key}" if key else where, problem) from None
+
+
+def _did_you_mean(cls: type, key: str) -> str:
+    """'; did you mean `tolerance_mm`?' for `job.tolerence_mm`: the closest key the table has."""
+    import difflib
+
+    from msgspec import inspect
+
+    info: Any = inspect.type_info(cls)
+    *parents, name = key.split(".")
+    for part in parents:
+        if "[" in part:  # a list element ("sequence[0]"): its items' type
+            part = part.split("[")[0]
+        info = _field_type(info, part)
+        while isinstance(info, inspect.ListType):
+            info = info.item_type
+        if not isinstance(info, inspect.StructType):
+            return ""
+    if not isinstance(info, inspect.StructType):
+        return ""
+    names = [f.encode_name for f in info.fields]
+    close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    return f"; did you mean `{close[0]}`?" if close else f" (known: {', '.join(names)})"
+
+
+def _field_type(info: Any, name: str) -> Any:
+    from msgspec import inspect
+
+    if not isinstance(info, inspect.StructType):
+        return None
+    for f in info.fields:
+        if f.encode_name == name:
+            t = f.type
+            if isinstance(t, inspect.UnionType):  # `X | None`: the struct among the options
+                t = next((o for o in t.types if isinstance(o, inspect.StructType | inspect.ListType)), None)
+            return t
+    return None
 
 
 def loads(text: str, where: str = "plan") -> Plan:

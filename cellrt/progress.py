@@ -202,3 +202,13 @@ class PassWatch:
                 text = (f"{self._label}: {self.clock() - self._t_start:.1f} s, {self._frames} Vicon frames seen "
                         f"(averaging {self._frames_wanted})")
             self.show(text, False)
+
+
+def operator_line(ev: m.OperatorEvent) -> str:
+    """An operator event as the progress output and the audit say it."""
+    by = " by " + ev.who if ev.who else ""
+    via = f" via {ev.via}" if ev.via else ""
+    why = f": {ev.reason}" if ev.reason else ""
+    if ev.action == "confirm":
+        return f"operator: {ev.question} -> {ev.outcome}{by}{via}{why}"
+    return f"operator: {ev.action} -> {ev.outcome}{by}{via} (cycle {ev.cycle}, {ev.state or '?'}){why}"

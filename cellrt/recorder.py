@@ -61,7 +61,8 @@ _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description
 
 
 # Types that get a Foxglove view (cellrt.export.FoxgloveMapper) or attach the twin (JobMetadata).
-_FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata"})
+_FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata",
+                             "OperatorEvent"})
 
 
 def part_path(path: Path) -> Path:

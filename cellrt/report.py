@@ -17,8 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cellrt.audit import JobLog, format_text, verdict
+from cellrt.audit import JobLog, format_text, operator_text, verdict
 from cellrt.errors import BadInput
+from cellrt.verdict import describe
 
 
 def _plt():
@@ -37,10 +38,12 @@ def _tracker_y() -> list[float]:
 
 
 def _colors(n: int) -> list[Any]:
+    """One clearly different colour per cycle: a qualitative palette (a sequential map made
+    neighbouring cycles near-identical), the 20-colour one past 10 cycles."""
     import matplotlib
 
-    cmap = matplotlib.colormaps["viridis"]
-    return [cmap(i / max(1, n - 1) * 0.9) for i in range(n)]
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)]
 
 
 def _legend(ax: Any, **kw: Any) -> None:
@@ -125,17 +128,22 @@ def fig_delta_b(log: JobLog, plt) -> Any:
         ax.text(0.5, 0.5, "no RLS update in this log: B was never changed", ha="center", va="center")
         ax.set_axis_off()
         return fig
+    from matplotlib.colors import SymLogNorm
+
     mats = [np.asarray(u.delta_b, dtype=float) for u in ups]
     vmax = max(float(np.max(np.abs(d))) for d in mats) or 1.0
+    # A few rows change by orders of magnitude more than the rest: on a linear scale every other
+    # cell is white. Linear within 1 % of the largest change, logarithmic beyond.
+    norm = SymLogNorm(linthresh=vmax * 1e-2, vmin=-vmax, vmax=vmax, base=10)
     fig, axes = plt.subplots(1, len(mats), figsize=(max(4.0, 1.9 * len(mats)) + 1, 5.2), squeeze=False,
                              sharey=True, layout="constrained")
     im = None
     for ax, d, u in zip(axes.flat, mats, ups, strict=True):
-        im = ax.imshow(d, aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
+        im = ax.imshow(d, aspect="auto", cmap="RdBu_r", norm=norm, interpolation="nearest")
         ax.set_xticks(range(d.shape[1]), [f"T{j}" for j in range(d.shape[1])], fontsize=8)
         ax.set_title(f"cycle {u.cycle}\n{u.trigger.replace('_', ' ')}", fontsize=9)
     axes.flat[0].set_ylabel("row of B (observables, then the PCA states)")
-    fig.colorbar(im, ax=list(axes.flat), shrink=0.8, label="change of B")
+    fig.colorbar(im, ax=list(axes.flat), shrink=0.8, label="change of B (symmetric log scale)")
     fig.suptitle("Change of B at each RLS update (cf. paper Fig. 10)")
     return fig
 
@@ -151,10 +159,15 @@ def fig_errors(s: dict[str, Any], plt) -> Any:
     for c in s["cycles"]:
         if c["rls_updated"]:
             ax.axvline(c["index"], color="0.8", lw=6, zorder=0)
-    if s["plan"]:
-        ax.axhline(s["plan"]["tolerance_mm"], color="g", ls=":", label="tolerance")
-    ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_xlabel("cycle (grey: RLS update)")
+    tol = s.get("tolerance_mm") or (s["plan"] or {}).get("tolerance_mm")
+    if tol:
+        ax.axhline(tol, color="g", ls=":", lw=1.5, label=f"tolerance {tol:g} mm")
+    # Errors are never negative: a linear axis from 0, every cycle from 0 on shown.
+    ax.set_ylim(bottom=0)
+    if rows:
+        ax.set_xlim(rows[0]["index"] - 0.4, rows[-1]["index"] + 0.4)
+        ax.set_xticks([r["index"] for r in rows])
+    ax.set_xlabel("cycle (grey band: RLS update)")
     ax.set_ylabel("mm")
     ax.set_title("Errors per cycle")
     ax.grid(alpha=0.3)
@@ -186,8 +199,15 @@ def fig_timeline(log: JobLog, plt) -> Any:
         ax.broken_barh(spans.get(st, []), (i - 0.4, 0.8), color=cols[st])
     ax.set_yticks(range(len(order)), order, fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlabel("time since the job started (s)")
-    ax.set_title("State timeline")
+    # Operator events (purple) and faults (red) as marked instants over every state.
+    marks = [((e.stamp_ns - t0) / 1e9, f"{e.action} {e.outcome}", "purple") for e in log.operator_events]
+    marks += [((f.stamp_ns - t0) / 1e9, f"fault: {f.node}", "red") for f in log.faults]
+    for i, (x, text, col) in enumerate(sorted(marks)):
+        ax.axvline(x, color=col, lw=1.2, ls="--")
+        ax.annotate(text, (x, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -10 - 10 * (i % 3)),
+                    textcoords="offset points", fontsize=7, color=col)
+    ax.set_xlabel("time since the job started (s)" + ("; purple: operator, red: fault" if marks else ""))
+    ax.set_title("State timeline", pad=14 if marks else 6)
     ax.grid(axis="x", alpha=0.3)
     return fig
 
@@ -203,6 +223,11 @@ def fig_solve(s: dict[str, Any], log: JobLog, plt) -> Any:
     for k, v in zip(ks, ms, strict=True):
         it = log.plans[k].iterations if k in log.plans else None
         ax.text(k, v, f"{v:.1f}" + (f"\n{it} it" if it is not None else ""), ha="center", va="bottom", fontsize=7)
+    top = max([*ms, *(p.solve_ms for p in planned.values()), 0.0])
+    if top > 0:
+        ax.set_ylim(0, top * 1.35)  # room for the two-line labels below the title and the legend
+    if ks:
+        ax.set_xticks(sorted(set(ks) | set(planned)))
     ax.set_xlabel("cycle")
     ax.set_ylabel("MPC solve (ms)")
     ax.set_title("MPC solve time per cycle")
@@ -222,6 +247,9 @@ FIGURES: tuple[tuple[str, str, Callable[[dict[str, Any], JobLog, Any], Any]], ..
     ("solve_times.png", "MPC solve times", lambda s, lg, plt: fig_solve(s, lg, plt)),
 )
 
+# The banner's colour by verdict (met green, not met amber, faulted red, aborted purple, unknown grey).
+VERDICT_COLOURS = {"met": "#2e7d32", "not_met": "#e68a00", "faulted": "#c62828", "aborted": "#6a1b9a", "none": "#757575"}
+
 _CSS = """
 body{font-family:system-ui,sans-serif;margin:24px;color:#222;background:#fafafa;max-width:1100px}
 h1{font-size:22px} h2{font-size:17px;margin-top:28px;border-bottom:1px solid #ccc}
@@ -229,8 +257,11 @@ table{border-collapse:collapse;font-size:13px} td,th{border:1px solid #ccc;paddi
 th{background:#eee} td.l{text-align:left}
 .ok{background:#d9f2d9;border:1px solid #6c6;padding:8px} .bad{background:#f8d7d7;border:1px solid #c66;padding:8px}
 .warn{background:#fff3cd;border:1px solid #cb6;padding:8px}
+.verdict{font-size:20px;font-weight:bold;padding:12px;margin:8px 0;border-radius:4px;color:#fff}
+%VERDICTS%
+.integrity{margin:8px 0}
 img{max-width:100%;border:1px solid #ddd;background:#fff;margin:6px 0} pre{font-size:12px;background:#fff;padding:8px;overflow:auto}
-"""
+""".replace("%VERDICTS%", " ".join(f".v-{k}{{background:{c}}}" for k, c in VERDICT_COLOURS.items()))
 
 
 def _e(v: Any) -> str:
@@ -253,14 +284,28 @@ def _cycles_table(s: dict[str, Any]) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
+def _utc(ns: int | None) -> str:
+    import datetime as dt
+
+    if not ns:
+        return "-"
+    return dt.datetime.fromtimestamp(ns / 1e9, dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
 def _facts(s: dict[str, Any]) -> str:
     job, plan = s["job"] or {}, s["plan"] or {}
+    tol = s.get("tolerance_mm")
     facts = [
-        ("log", s["file"]), ("job", job.get("job_id", "-")), ("plan", plan.get("name", "-")),
+        ("log", s["file"]), ("job", job.get("job_id", "-")), ("started", _utc(job.get("started_ns"))),
+        ("plan", plan.get("name", "-")), ("plan file", job.get("plan_path") or "- (not recorded)"),
+        ("plan sha256", job.get("plan_sha256") or "-"),
+        ("tolerance", "-" if tol is None else f"{tol:g} mm in at most {plan.get('max_cycles', '?')} cycles"),
+        ("seed", "-" if job.get("seed") is None else str(job["seed"])),
         ("cell", job.get("cell_id", "-")), ("software", f"cellrt {job.get('software_version', '?')}"),
         ("twin", f"{job.get('twin_path', '-')} (sha256 {job.get('twin_hash', '-') or '-'})"),
         ("adaptation", "-" if job.get("adapt") is None else ("on" if job["adapt"] else "off")),
         ("outcome", s["outcome"] or "(no end record)"), ("final max |x - r|", f"{_f(s['final_max_error_mm'])} mm"),
+        ("verdict", describe(s.get("verdict"), s["final_max_error_mm"], tol)),
         ("faults", str(len(s["faults"]))),
         ("recorder", "-" if s["recorder"] is None else
          f"received {s['recorder']['received']}, written {s['recorder']['written']}, dropped {s['recorder']['dropped']}"),
@@ -275,16 +320,22 @@ def _page(s: dict[str, Any], images: list[tuple[str, str, str]]) -> str:
                      f"{(' (' + _e(f['detail']) + ')') if f['detail'] else ''}</li>" for f in s["faults"])
     figs = "".join(f"<h2>{_e(title)}</h2><img alt='{_e(title)}' src='data:image/png;base64,{data}'>"
                    for _, title, data in images)
+    v = s.get("verdict")
+    banner = (f"<div class='verdict v-{_e(v or 'none')}' id='verdict'>"
+              f"{_e(describe(v, s['final_max_error_mm'], s.get('tolerance_mm')))}</div>")
+    ops = "".join(f"<li>{_e(_utc(e['stamp_ns']))}: {_e(operator_text(e))}</li>" for e in s.get("operator_events", []))
     title = f"cellrt audit: {(s['job'] or {}).get('job_id', s['file'])}"
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <meta http-equiv="Content-Security-Policy" content="default-src 'none'; img-src data:; style-src 'unsafe-inline'">
 <title>{_e(title)}</title><style>{_CSS}</style></head><body>
 <h1>{_e(title)}</h1>
-<div class="{cls}"><b>{_e(verdict(s))}</b>{f'<ul>{problems}</ul>' if problems else ''}</div>
+{banner}
+<div class="{cls} integrity" id="integrity">log: <b>{_e(verdict(s))}</b>{f'<ul>{problems}</ul>' if problems else ''}</div>
 <h2>Job</h2>{_facts(s)}
 <h2>Cycles</h2>{_cycles_table(s)}
 {f'<h2>Faults</h2><ul>{faults}</ul>' if faults else ''}
+<h2>Operator events</h2>{f'<ul>{ops}</ul>' if ops else '<p>none: no pause, resume, abort or question</p>'}
 {figs}
 <h2>Summary as text</h2><pre>{_e(format_text(s))}</pre>
 </body></html>

@@ -153,4 +153,4 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     if result is None:
         return 1
     _summary(result, log_path, time.monotonic() - t_start)
-    return verdict.exit_code(result.verdict)
+    return verdict.exit_code(result.verdict, result.outcome)

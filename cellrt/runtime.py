@@ -34,7 +34,7 @@ from cellrt.errors import BadInput, CellrtError, JobFault
 from cellrt.machine import CycleModel, build
 from cellrt.plan import Plan
 from cellrt.planning import MpcError
-from cellrt.progress import PassWatch
+from cellrt.progress import PassWatch, operator_line
 from cellrt.recorder_watch import RecorderWatch
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
@@ -97,6 +97,7 @@ class Runtime(CycleModel):
         confirm: Callable[[str], bool] | None = None,
         event: Callable[[str], None] | None = None,
         live: Callable[[str, bool], None] | None = None,
+        confirm_wait_s: float = 0.0,
     ) -> None:
         super().__init__()
         self.plan = plan
@@ -124,13 +125,21 @@ class Runtime(CycleModel):
         self.vicon = ViconClient(self.cmd)
         self.gripper = GripperClient(self.cmd)
         self.ctl = FormingController(plan, twin, self.adapt)
-        self.result = JobResult(self.job_id, "running", tolerance_mm=plan.job.tolerance_mm)
+        # Only a closed-loop job aims at a target; an open-loop sequence has nothing to be within.
+        self.result = JobResult(self.job_id, "running",
+                                tolerance_mm=plan.job.tolerance_mm if plan.job.kind == "mpc" else None)
         self._fault_cause = ""
         self._fault_lock = threading.Lock()
         self._pause = threading.Event()
         self._resume = threading.Event()
         self._abort = threading.Event()
         self._last_request: m.Operator | None = None
+        # A question to the operator waiting for an answer over the bus (the live view's confirm).
+        self.confirm_wait_s = confirm_wait_s
+        self._question: str | None = None
+        self._answer: m.Operator | None = None
+        self._answered = threading.Event()
+        self._question_lock = threading.Lock()
         self._status: PassWatch | None = None
         self._entered = time.monotonic()
         self._prev_state = "idle"
@@ -199,6 +208,16 @@ class Runtime(CycleModel):
     def _on_operator(self, msg: m.Operator, key: str) -> None:
         if msg.job_id and msg.job_id != self.job_id:
             self._operator_event(msg.action, "ignored", f"for job {msg.job_id}", msg.who, msg.via)
+            return
+        if msg.action == "confirm":
+            with self._question_lock:
+                pending = self._question is not None and self._answer is None
+                if pending:
+                    self._answer = msg
+            if pending:
+                self._answered.set()
+            else:
+                self._operator_event("confirm", "ignored", "no question is waiting for an answer", msg.who, msg.via)
             return
         if self.result.outcome != "running" or self._abort.is_set():
             self._operator_event(msg.action, "ignored", "the job is ending", msg.who, msg.via)
@@ -433,9 +452,7 @@ class Runtime(CycleModel):
         self.progress(f"re-sync: the strip is {off:.2f} mm from {what} (limit {limit} mm)")
         if off > limit:
             question = f"the strip is {off:.2f} mm from {what} (limit {limit} mm): continue the job anyway?"
-            yes = self.confirm(question)
-            self._operator_event("confirm", "accepted" if yes else "refused", getattr(self.confirm, "how", ""),
-                                 getattr(self.confirm, "who", ""), getattr(self.confirm, "via", ""), question)
+            yes = self._confirm(question)
             if not yes:
                 raise JobFault(f"resume: the strip is {off:.2f} mm from {what} (limit {limit} mm); not continuing")
         if full:
@@ -445,6 +462,32 @@ class Runtime(CycleModel):
         else:
             # The strip as it is now is the state to plan from; the cycle count stays.
             self.captured_initial()  # type: ignore[attr-defined]
+
+    def _confirm(self, question: str) -> bool:
+        """Ask the operator: at the terminal (or the command line's standing answer), else, for up to
+        `confirm_wait_s`, over the bus (`cellrt live --operator`'s confirm). Every answer is an event."""
+        asked_here = getattr(self.confirm, "interactive", True)
+        if asked_here or self.confirm_wait_s <= 0:
+            yes = self.confirm(question)
+            self._operator_event("confirm", "accepted" if yes else "refused", getattr(self.confirm, "how", ""),
+                                 getattr(self.confirm, "who", ""), getattr(self.confirm, "via", ""), question)
+            return yes
+        with self._question_lock:
+            self._question, self._answer = question, None
+            self._answered.clear()
+        self._operator_event("confirm", "asked", f"waiting up to {self.confirm_wait_s:g} s for an answer",
+                             question=question)
+        self.progress(f"waiting up to {self.confirm_wait_s:g} s for the operator's answer (Foxglove: cellrt/confirm)")
+        # The strip was just captured: the wait runs in `capture`, whose timeout must not end it.
+        got = self._answered.wait(max(0.0, min(self.confirm_wait_s, self._timeout("capture") - 1.0)))
+        with self._question_lock:
+            ans, self._question = self._answer, None
+        if not got or ans is None:
+            self._operator_event("confirm", "refused", f"no answer within {self.confirm_wait_s:g} s", question=question)
+            return False
+        yes = bool(ans.answer)
+        self._operator_event("confirm", "accepted" if yes else "refused", ans.reason, ans.who, ans.via, question)
+        return yes
 
     @contextlib.contextmanager
     def _watching(self, what: str, *args: Any) -> Iterator[None]:
@@ -623,16 +666,6 @@ def _reason_of(e: BaseException) -> str:
         return "interrupted by the operator (Ctrl-C)"
     text = str(e)
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
-
-
-def operator_line(ev: m.OperatorEvent) -> str:
-    """An operator event as the progress output and the audit say it."""
-    by = " by " + ev.who if ev.who else ""
-    via = f" via {ev.via}" if ev.via else ""
-    why = f": {ev.reason}" if ev.reason else ""
-    if ev.action == "confirm":
-        return f"operator: {ev.question} -> {ev.outcome}{by}{via}{why}"
-    return f"operator: {ev.action} {ev.outcome}{by}{via} (cycle {ev.cycle}, {ev.state or '?'}){why}"
 
 
 def _wake_request() -> int | str:

@@ -6,7 +6,8 @@ same rule judges the job at its end (the runtime puts it in JobEnd) and an old l
 predates the verdict (the audit derives it from the stored plan's tolerance).
 
 Exit codes of the commands that run a job (`cellrt dry-run`, `run`, `resume`), one per verdict:
-0 met, 3 not met, 1 faulted or aborted; 2 stays bad input (nothing ran), 130 Ctrl-C.
+0 met, 3 not met, 1 faulted or aborted; 2 stays bad input (nothing ran), 130 Ctrl-C. A job with no
+tolerance to judge (an open-loop sequence) exits 0 when done.
 """
 
 from __future__ import annotations
@@ -48,5 +49,9 @@ def describe(verdict: str | None, final_max_error_mm: float | None, tolerance_mm
     return f"{head}: max error {final_max_error_mm:.2f} mm {rel} tolerance {tolerance_mm:g} mm"
 
 
-def exit_code(verdict: str | None) -> int:
-    return EXIT_CODES.get(verdict or "faulted", 1)
+def exit_code(verdict: str | None, outcome: str = "faulted") -> int:
+    """The exit code of a job command; a job that cannot be judged (no tolerance: an open-loop
+    sequence) exits by its outcome alone."""
+    if verdict is None:
+        return 0 if outcome == "done" else 1
+    return EXIT_CODES[verdict]

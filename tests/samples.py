@@ -41,9 +41,11 @@ def all_samples() -> dict[str, m.Message]:
         m.JobMetadata(**S, job_id="j1", name="large", cell_id="cell1", software_version="0.1.0", plan_toml="[job]\n"),
         m.CycleRecord(**S, job_id="j1", cycle=1, toolpath_mm=Z, measured_mm=[0.0] * 8, predicted_mm=[0.0] * 8,
                       max_error_mm=3.0, rls_updated=True, solve_ms=0.2),
-        m.JobEnd(**S, job_id="j1", outcome="done", cycles=6, final_max_error_mm=1.2),
+        m.JobEnd(**S, job_id="j1", outcome="done", cycles=6, final_max_error_mm=1.2, verdict="met", tolerance_mm=1.5),
         m.RecorderStats(**S, received=10, written=10, dropped=0),
-        m.Operator(**S, action="pause"),
+        m.Operator(**S, action="pause", reason="check", who="ana@cell-pc", via="ctl"),
+        m.OperatorEvent(**S, job_id="j1", cycle=2, state="plan", action="pause", outcome="paused", reason="check",
+                        who="ana@cell-pc", via="ctl"),
     ]
     samples = {type(x).__name__: x for x in out}
     assert set(samples) == set(m.MESSAGE_TYPES), set(m.MESSAGE_TYPES) - set(samples)

@@ -48,7 +48,7 @@ def test_json_contract(log, capsys) -> None:
     assert {u["cycle"] for u in s["rls_updates"]} == {c["index"] for c in s["cycles"] if c["rls_updated"]}
     assert set(s["state_times_s"]) >= {"plan", "home", "grip", "stream", "return", "release", "capture", "update"}
     code, out, _ = run_cli(["audit", log], capsys)
-    assert code == 0 and "verdict   COMPLETE; integrity OK" in out
+    assert code == 0 and "log check COMPLETE; integrity OK" in out
 
 
 def test_cut_off_logs(log, tmp_path, capsys) -> None:

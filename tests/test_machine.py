@@ -1,6 +1,8 @@
 """The cycle state machine: the table, timeouts as faults, sequence checking, the diagram."""
 
+import struct
 import time
+from pathlib import Path
 
 import pytest
 from transitions import MachineError
@@ -89,3 +91,18 @@ def test_check_sequence_names_the_bad_step():
 def test_draw_writes_a_png(tmp_path):
     out = mc.draw(tmp_path / "cycle.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+def test_the_docs_diagram_is_the_machine_of_today(tmp_path):
+    """docs/cycle.png is drawn from docs/cycle.dot, and that is the DOT of the machine's table now:
+    a transition added without `cellrt machine --draw docs/cycle.png` fails here."""
+    root = Path(__file__).resolve().parent.parent
+    shipped = (root / mc.DIAGRAM_DOT).read_text()
+    assert shipped == mc.dot_source(), "docs/cycle.dot is stale: run `cellrt machine --draw docs/cycle.png`"
+    for trigger, _, _ in mc.TRANSITIONS:
+        assert f"label={trigger}" in shipped or f'label="{trigger}"' in shipped, trigger
+    fresh = mc.draw(tmp_path / "cycle.png")
+    png = (root / "docs" / "cycle.png").read_bytes()
+    size = struct.unpack(">II", png[16:24])  # the IHDR chunk: width, height
+    assert size == struct.unpack(">II", fresh.read_bytes()[16:24])
+    assert size[0] <= 1000, f"{size[0]} px wide: unreadable at the README's width"

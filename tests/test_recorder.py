@@ -59,7 +59,8 @@ def test_every_type_in_and_out(router, tmp_path):
     # Same bytes out as in, and they decode back to the same message.
     first = {}
     for x in msgs:
-        first.setdefault(x.type_name, x)
+        if x.topic.startswith(f"cell/{CELL}/test/"):  # not the recorder's own stats
+            first.setdefault(x.type_name, x)
     for name, msg in samples.items():
         back = m.decode(first[name].data, type(msg))
         assert back == msg

@@ -384,7 +384,8 @@ def figures(runs: Sequence[Run], method: str | None = None) -> dict[str, float]:
         "rise_after_near_count": sum(r.rise_after_near for r in ad),
         "shipped_within_tol": sum(r.success for r in ad if r.target.kind == "shipped"),
         "shipped_jobs": sum(1 for r in ad if r.target.kind == "shipped"),
-        "failed_runs": sum(r.exit_code not in (0,) for r in ad + st),
+        # A run that ended short of its tolerance exits 3 (cellrt/verdict.py): a result, not a failed run.
+        "failed_runs": sum(r.exit_code not in (0, 3) for r in ad + st),
     }
 
 

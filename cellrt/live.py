@@ -121,11 +121,19 @@ def operator_services(foxglove: Any, bus: Any, cell_id: str) -> list[Any]:
             name="cellrt.OperatorCallResult", encoding="jsonschema", data=json.dumps(RESPONSE_SCHEMA).encode())),
     )
 
+    # Who is on the bus, kept current by the liveliness tokens: a call checks it without a query.
+    alive: set[str] = set()
+
+    def on_alive(node: str, up: bool) -> None:
+        (alive.add if up else alive.discard)(node)
+
+    bus.watch_alive(on_alive)
+
     def handler_for(action: str):
         def handle(req: Any) -> bytes:
             # An exception here is sent to the client as the call's error message (one line).
             msg = operator_request(action, bytes(req.payload), f"foxglove client {req.client_id}")
-            if topics.RUNTIME not in bus.alive_nodes(timeout_s=1.0):
+            if topics.RUNTIME not in alive:
                 raise CellrtError(f"no job is running on cell {cell_id}")
             bus.publish(topics.OPERATOR_REQUEST, msg)
             sys.stderr.write(f"cellrt live: {action} sent for {msg.who}" + (f": {msg.reason}" if msg.reason else "")

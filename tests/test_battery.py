@@ -108,7 +108,7 @@ def test_one_whole_dry_run_of_a_target(tmp_path, targets):
     """The battery's runner: a real dry run (processes, bus, recorder), its course read back."""
     t = targets[0]
     r = battery.run_dry(t, True, None, Path(tmp_path))
-    assert r.exit_code == 0, r
+    assert r.exit_code == (0 if r.final_mm < r.tolerance_mm else 3), r  # the verdict's exit code
     assert 1 <= r.cycles <= 6 and len(r.measured_mm) == r.cycles + 1
     np.testing.assert_allclose(r.errors_mm, [np.max(np.abs(np.array(x) - t.deflection_mm)) for x in r.measured_mm])
     assert r.first_coeffs_mm is not None and abs(float(chebyshev.start_row() @ r.first_coeffs_mm)) < 1e-9

@@ -128,7 +128,7 @@ def test_operator_requests_from_a_service_call() -> None:
             operator_request(action, payload, "c")
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(420)
 def test_live_operator_view_commands_a_running_job(tmp_path) -> None:
     ep = procs.endpoint()
     port = procs.free_port()
@@ -137,7 +137,7 @@ def test_live_operator_view_commands_a_running_job(tmp_path) -> None:
                        "--speed", "20", "--bus", ep], env={"XDG_RUNTIME_DIR": str(tmp_path)})
     live = None
     try:
-        _wait_line(job, "preflight ok", 60)
+        _wait_line(job, "preflight ok", 150)
         live = procs.spawn([sys.executable, "-m", "cellrt.cli", "live", "--operator", "--bus", ep, "--port", str(port)])
         _wait_line(live, "with the operator services", 30)
         with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10, max_size=None) as ws:

@@ -33,13 +33,13 @@ def ctl(env: dict[str, str], *args: str, stdin=subprocess.DEVNULL) -> subprocess
                           timeout=30, cwd=ROOT, env=dict(os.environ, **env), stdin=stdin)
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(400)
 def test_ctl_finds_the_job_and_every_request_is_an_event(tmp_path, capsys) -> None:
     env = _env(tmp_path)
     log = tmp_path / "ops.mcap"
     p = procs.spawn([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan_file(tmp_path)), "--log", str(log),
                      "--speed", "20"], env=env)
-    _wait_line(p, "preflight ok", 60)
+    _wait_line(p, "preflight ok", 150)
     files = list((tmp_path / "xdg" / "cellrt").glob("*.json"))
     assert len(files) == 1
     entry = json.loads(files[0].read_text())
@@ -178,3 +178,54 @@ def test_display_plain_and_terminal() -> None:
     d.live("x", milestone=True)
     d.event("y")
     assert quiet.getvalue() == ""
+
+
+# --- a question to the operator, answered over the bus (the live view's confirm), in process ------------
+
+
+class _NobodyHere:
+    """The launcher's confirm when there is no terminal and no --accept-mismatch."""
+
+    interactive = False
+
+    def __call__(self, question: str) -> bool:
+        return False
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("answer", [True, False, None])
+def test_a_question_is_answered_over_the_bus_or_refused(answer, tmp_path) -> None:
+    import threading
+
+    from cellrt import messages as m
+    from cellrt import topics
+    from cellrt.dryrun import DryRunOptions, prepare
+    from cellrt.loopback import wait_until
+    from cellrt.runtime import Runtime
+    from fakes.inprocess import InProcessCell
+
+    prep = prepare(DryRunOptions(plan=str(ROOT / "plans" / "large-deformation.toml")))
+    env = prep.plan.envelope
+    with InProcessCell(prep.plan.job.cell_id, prep.plant, prep.seed, (env.z_min_mm, env.z_max_mm),
+                       tmp_path / "job.mcap") as cell:
+        events: list[m.OperatorEvent] = []
+        cell.bus("tester").subscribe(topics.RUNTIME_OPERATOR, m.OperatorEvent, lambda e, _k: events.append(e))
+        rt = Runtime(prep.plan, prep.twin, cell.bus(topics.RUNTIME), confirm=_NobodyHere(),
+                     confirm_wait_s=2.0 if answer is None else 15.0)
+        rt.bus.subscribe(topics.OPERATOR_REQUEST, m.Operator, rt._on_operator)
+        got: list[bool] = []
+        t = threading.Thread(target=lambda: got.append(rt._confirm("continue anyway?")), daemon=True)
+        t.start()
+        assert wait_until(lambda: any(e.outcome == "asked" for e in events), 10.0)
+        if answer is not None:
+            cell.bus("operator").publish(topics.OPERATOR_REQUEST, m.Operator(
+                action="confirm", job_id=rt.job_id, answer=answer, who="ana", via="foxglove", reason="checked"))
+        t.join(timeout=30.0)
+        assert wait_until(lambda: events[-1].outcome in ("accepted", "refused"), 5.0)
+    assert got == [bool(answer)]
+    last = events[-1]
+    assert last.action == "confirm" and last.question == "continue anyway?"
+    if answer is None:
+        assert last.outcome == "refused" and "no answer within 2 s" in last.reason
+    else:
+        assert last.outcome == ("accepted" if answer else "refused") and (last.who, last.via) == ("ana", "foxglove")

@@ -134,7 +134,7 @@ def test_live_operator_view_commands_a_running_job(tmp_path) -> None:
     port = procs.free_port()
     log = tmp_path / "live.mcap"
     job = procs.spawn([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan_file(tmp_path)), "--log", str(log),
-                       "--speed", "20", "--bus", ep], env={"XDG_RUNTIME_DIR": str(tmp_path)})
+                       "--speed", "5", "--bus", ep], env={"XDG_RUNTIME_DIR": str(tmp_path)})
     live = None
     try:
         _wait_line(job, "preflight ok", 150)
@@ -156,12 +156,7 @@ def _drive(client: FoxgloveClient, job) -> dict[str, dict]:
     assert "services" in client.info["capabilities"] and "json" in client.info.get("supportedEncodings", [])
     svc = client.services["cellrt/pause"]
     assert svc["request"]["encoding"] == "json" and "reason" in json.loads(svc["request"]["schema"])["properties"]
-    # Live channels: the runtime's and the devices' with the log's schemas, and the Foxglove extras.
-    want = {"cell1/runtime/transition", "cell1/arm/state", "cell1/foxglove/strip", "cell1/foxglove/log",
-            "cell1/runtime/cycle", "cell1/arm/toolpath"}
-    client.pump(lambda: {f"cell/{t}" for t in want} <= set(client.channels), timeout_s=60)
-    assert client.channels["cell/cell1/runtime/cycle"]["schemaName"] == "cellrt.CycleRecord"
-
+    # Pause first, while the job surely runs (a loaded machine is slow to bring the bridge up).
     got = client.call("cellrt/pause", {"reason": "from foxglove", "who": "ana"})
     assert got[0] == "response", got
     _, _, enc, body = got
@@ -175,6 +170,11 @@ def _drive(client: FoxgloveClient, job) -> dict[str, dict]:
     assert bad[0] == "failure" and "invalid request" in bad[2]
     assert client.call("cellrt/resume", {"reason": "go on"})[0] == "response"
     _wait_line(job, "resume -> resumed", 30)
+    # Live channels: the runtime's and the devices' with the log's schemas, and the Foxglove extras.
+    want = {"cell1/runtime/transition", "cell1/arm/state", "cell1/foxglove/strip", "cell1/foxglove/log",
+            "cell1/runtime/cycle", "cell1/arm/toolpath", "cell1/runtime/operator", "cell1/runtime/plan"}
+    client.pump(lambda: {f"cell/{t}" for t in want} <= set(client.channels), timeout_s=90)
+    assert client.channels["cell/cell1/runtime/cycle"]["schemaName"] == "cellrt.CycleRecord"
     assert client.call("cellrt/abort", {"reason": "enough"})[0] == "response"
     assert job.wait(timeout=60) == 1
     # With the job gone, a call is refused with the reason, not sent into the void.

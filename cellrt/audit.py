@@ -595,7 +595,8 @@ def operator_text(e: dict[str, Any]) -> str:
     via = f" via {e['via']}" if e["via"] else ""
     why = f": {e['reason']}" if e["reason"] else ""
     if e["action"] == "confirm":
-        return f"cycle {e['cycle']}: asked \"{e['question']}\" -> {e['outcome']}{by}{via}{why}"
+        asked = f" (the question: \"{e['question']}\")" if e["question"] else ""
+        return f"cycle {e['cycle']}: confirm -> {e['outcome']}{by}{via}{why}{asked}"
     return f"cycle {e['cycle']} ({e['state'] or '?'}): {e['action']} -> {e['outcome']}{by}{via}{why}"
 
 

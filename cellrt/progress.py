@@ -210,5 +210,6 @@ def operator_line(ev: m.OperatorEvent) -> str:
     via = f" via {ev.via}" if ev.via else ""
     why = f": {ev.reason}" if ev.reason else ""
     if ev.action == "confirm":
-        return f"operator: {ev.question} -> {ev.outcome}{by}{via}{why}"
+        asked = f' (the question: "{ev.question}")' if ev.question else ""
+        return f"operator: confirm -> {ev.outcome}{by}{via}{why}{asked}"
     return f"operator: {ev.action} -> {ev.outcome}{by}{via} (cycle {ev.cycle}, {ev.state or '?'}){why}"

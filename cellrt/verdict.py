@@ -45,6 +45,8 @@ def describe(verdict: str | None, final_max_error_mm: float | None, tolerance_mm
     head = WORDS[verdict]
     if final_max_error_mm is None or tolerance_mm is None:
         return head
+    if verdict in ("faulted", "aborted"):  # the part was not finished: its last error is only a fact
+        return f"{head} (last max error {final_max_error_mm:.2f} mm; tolerance {tolerance_mm:g} mm)"
     rel = "<" if final_max_error_mm < tolerance_mm else ">="
     return f"{head}: max error {final_max_error_mm:.2f} mm {rel} tolerance {tolerance_mm:g} mm"
 

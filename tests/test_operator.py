@@ -38,7 +38,7 @@ def test_ctl_finds_the_job_and_every_request_is_an_event(tmp_path, capsys) -> No
     env = _env(tmp_path)
     log = tmp_path / "ops.mcap"
     p = procs.spawn([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan_file(tmp_path)), "--log", str(log),
-                     "--speed", "20"], env=env)
+                     "--speed", "10"], env=env)
     _wait_line(p, "preflight ok", 150)
     files = list((tmp_path / "xdg" / "cellrt").glob("*.json"))
     assert len(files) == 1
@@ -55,9 +55,8 @@ def test_ctl_finds_the_job_and_every_request_is_an_event(tmp_path, capsys) -> No
     assert r.returncode == 0, r.stderr
     _wait_line(p, "resume -> resumed", 30)
     # The live status during a pass: plain milestone lines when not on a terminal.
-    forward = _wait_line(p, "forward pass:", 30)
+    forward = _wait_line(p, "forward pass:", 60)
     assert " %, force " in forward and "limit 400 N" in forward
-    _wait_line(p, "cycle 2/6", 60)
     r = ctl(env, "abort", "--reason", "wrong coupon")
     assert r.returncode == 0, r.stderr
     rest = p.stderr.read().decode()

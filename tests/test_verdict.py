@@ -25,6 +25,7 @@ def test_judge_and_exit_codes() -> None:
     assert [v.exit_code(x) for x in ("met", "not_met", "faulted", "aborted")] == [0, 3, 1, 1]
     assert v.exit_code(None, "done") == 0 and v.exit_code(None, "faulted") == 1
     assert v.describe("not_met", 4.6, 1.5) == "tolerance NOT met: max error 4.60 mm >= tolerance 1.5 mm"
+    assert v.describe("faulted", 18.4, 1.5) == "FAULTED (last max error 18.40 mm; tolerance 1.5 mm)"
     assert v.tolerance_met(0.2, 1.5) is True and v.tolerance_met(None, 1.5) is None
 
 

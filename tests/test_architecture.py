@@ -23,9 +23,9 @@ LAUNCHERS = {
     "cellrt.benchmarks.": ("fakes.", "drivers."),
 }
 
-# export.py still mixes the training-set export, the Foxglove mapper, the twin attachment and
-# the live bridge's command; that knot is the one cycle left, and no new module may join it.
-KNOWN_CYCLES = [["cellrt.bus_commands", "cellrt.export", "cellrt.recorder", "cellrt.twin.dataset"]]
+# export.py still mixes the training-set export and the Foxglove mapper (the live bridge is
+# cellrt/live.py): the dataset loader reads logs through it, the one cycle left; no module may join it.
+KNOWN_CYCLES = [["cellrt.export", "cellrt.twin.dataset"]]
 
 
 def _allowed(importer: str, imported: str) -> bool:

@@ -195,7 +195,8 @@ def test_live_bridge_serves_the_log_channels(log) -> None:
     import foxglove
 
     from cellrt.bus import Received
-    from cellrt.export import LiveBridge, channel_spec
+    from cellrt.export import channel_spec
+    from cellrt.live import LiveBridge
 
     ctx = foxglove.Context()
     server = foxglove.start_server(port=0, context=ctx)

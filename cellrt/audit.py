@@ -52,7 +52,7 @@ _DECODED: dict[str, type[m.Message]] = {
     cls.__name__: cls
     for cls in (
         m.JobMetadata, m.StateTransition, m.CycleRecord, m.TwinPrediction, m.PlanResult,
-        m.RlsUpdate, m.Fault, m.JobEnd, m.RecorderStats, m.Snapshot, m.Toolpath, m.Operator, m.OperatorEvent,
+        m.RlsUpdate, m.Fault, m.JobEnd, m.RecorderStats, m.Snapshot, m.Toolpath, m.OperatorEvent,
     )
 }
 _TOPIC_SUFFIX = {"Snapshot": "/runtime/measured", "Toolpath": "/arm/toolpath"}
@@ -96,7 +96,7 @@ class JobLog:
     rls: dict[int, m.RlsUpdate] = field(default_factory=dict)
     toolpaths: dict[int, m.Toolpath] = field(default_factory=dict)
     faults: list[m.Fault] = field(default_factory=list)
-    operator_requests: list[m.Operator] = field(default_factory=list)  # as sent (ctl, the live view)
+    operator_sent: list[m.Operator] = field(default_factory=list)  # the requests as sent (ctl, the live view)
     operator_events: list[m.OperatorEvent] = field(default_factory=list)  # what the runtime did with them
     job_end: m.JobEnd | None = None
     job_ends: list[m.JobEnd] = field(default_factory=list)
@@ -207,6 +207,7 @@ def _note_operator(log: JobLog, msg: Any) -> None:
         log.decode_problems.append(f"{msg.topic} #{msg.sequence}: {e.problem}")
         return
     log.operator_requests.append((msg.log_time_ns, req.action, req.job_id))
+    log.operator_sent.append(req)
 
 
 def _check_command(log: JobLog, data: bytes, last: int | None) -> int | None:
@@ -241,8 +242,6 @@ def _keep(log: JobLog, obj: m.Message, raw: bytes) -> None:
         log.faults.append(obj)
     elif isinstance(obj, m.OperatorEvent):
         log.operator_events.append(obj)
-    elif isinstance(obj, m.Operator):
-        log.operator_requests.append(obj)
     elif isinstance(obj, m.JobEnd):
         log.job_ends.append(obj)
         log.job_end = obj if log.job_end is None else log.job_end  # a second one is a problem, not the answer
@@ -562,7 +561,7 @@ def summarise(log: JobLog) -> dict[str, Any]:
         "tolerance_met": verdicts.tolerance_met(final, tolerance),
         "operator_events": [_operator_row(e) for e in log.operator_events],
         "operator_requests": [{"action": r.action, "job_id": r.job_id, "reason": r.reason, "who": r.who, "via": r.via,
-                               "stamp_ns": r.stamp_ns} for r in log.operator_requests],
+                               "stamp_ns": r.stamp_ns} for r in log.operator_sent],
         "faults": [{"node": f.node, "state": f.state, "cause": f.cause, "detail": f.detail,
                     "severity": f.severity, "stamp_ns": f.stamp_ns} for f in log.faults],
         "state_sequence_valid": not states,

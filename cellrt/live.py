@@ -4,8 +4,8 @@ Every bus sample goes to a Foxglove WebSocket channel with the log's topic and s
 layout, docs/foxglove-layout.json, works on the live bridge and on a log file alike), plus the
 Foxglove extras of cellrt/export.py (the strip in 3D against its target, a readable log).
 
-With `--operator` the bridge joins the bus as the operator node (on a secured cell: with the
-operator's certificate, so only a bridge started with the operator's role can command) and offers
+With `--operator` the bridge also joins the bus as the operator (with the operator's credentials:
+only a bridge that holds the operator's role can ask anything of the job) and offers
 four Foxglove WebSocket services: `cellrt/pause`, `cellrt/resume`, `cellrt/abort` and
 `cellrt/confirm`. A call is a JSON request (`reason`, optional `job_id`, `who`, and for confirm
 `answer`); it becomes one `Operator` request on the bus, marked `via: foxglove`, exactly what
@@ -16,6 +16,7 @@ into a typed request of bounded size, or refused.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import threading
@@ -157,17 +158,21 @@ def live(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise BadInput("--port", f"{args.port} is not a port number")
     operator = bool(getattr(args, "operator", False))
-    # The viewer's credentials, or with --operator the operator's (the cell's runtime directory or
-    # --bus-config): only the operator may publish requests on a secured bus.
-    node = topics.OPERATOR if operator else "live"
-    config = bus_config(args, node=topics.OPERATOR if operator else "viewer")
-    config.to_zenoh(node)  # a config it cannot honour is bad input before anything is served
+    # Two identities on a secured bus (the cell's runtime directory or --bus-config): the viewer
+    # hears the cell and may say nothing; the operator may only ask (operator/request) and see who
+    # is alive. With --operator the bridge holds both sessions, each with its own credentials.
+    config = bus_config(args, node="viewer")
+    config.to_zenoh("live")  # a config it cannot honour is bad input before anything is served
+    op_config = bus_config(args, node=topics.OPERATOR) if operator else None
+    if op_config is not None:
+        op_config.to_zenoh(topics.OPERATOR)
     bridge = LiveBridge(foxglove)
-    with terminate_on_signals() as stop, Bus(config, args.cell_id, node) as bus:
+    with terminate_on_signals() as stop, Bus(config, args.cell_id, "live") as bus, \
+            (Bus(op_config, args.cell_id, topics.OPERATOR) if op_config is not None else contextlib.nullcontext()) as op:
         kw: dict[str, Any] = {}
-        if operator:
+        if op is not None:
             kw = {"capabilities": [foxglove.Capability.Services], "supported_encodings": ["json"],
-                  "services": operator_services(foxglove, bus, args.cell_id)}
+                  "services": operator_services(foxglove, op, args.cell_id)}
         try:
             server = foxglove.start_server(name=f"cellrt {args.cell_id}", host=args.host, port=args.port, **kw)
         except Exception as e:  # the SDK raises its own error types (address in use, bad host)

@@ -138,7 +138,9 @@ def test_live_operator_view_commands_a_running_job(tmp_path) -> None:
     live = None
     try:
         _wait_line(job, "preflight ok", 150)
-        live = procs.spawn([sys.executable, "-m", "cellrt.cli", "live", "--operator", "--bus", ep, "--port", str(port)])
+        # The same user's runtime directory as the job's: there the bridge finds the operator's credentials.
+        live = procs.spawn([sys.executable, "-m", "cellrt.cli", "live", "--operator", "--bus", ep, "--port", str(port)],
+                           env={"XDG_RUNTIME_DIR": str(tmp_path)})
         _wait_line(live, "with the operator services", 30)
         with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10, max_size=None) as ws:
             channels = _drive(FoxgloveClient(ws), job)

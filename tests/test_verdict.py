@@ -33,11 +33,20 @@ def _job_end(log) -> dict:
     return [json.loads(m.data) for m in iter_log(log, LogState(path=log)) if m.type_name == "JobEnd"][0]
 
 
+TOLERANCE = 0.05  # mm: tighter than any job reaches in 6 cycles, so the job runs out of cycles
+
+
 @pytest.fixture(scope="module")
 def not_met(tmp_path_factory):
-    """The issue's case: no adaptation ends far from the target."""
-    log = tmp_path_factory.mktemp("nm") / "no-adapt.mcap"
-    r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", "--no-adapt", "--log", str(log)],
+    """A job that ends short of its tolerance: the shipped plan, with a tolerance it cannot meet."""
+    d = tmp_path_factory.mktemp("nm")
+    text = (ROOT / "plans" / "large-deformation.toml").read_text()
+    text = text.replace("tolerance_mm = 1.5", f"tolerance_mm = {TOLERANCE}").replace(
+        'twin = "twins/default.twin.npz"', f'twin = "{ROOT / "plans" / "twins" / "default.twin.npz"}"')
+    plan = d / "tight.toml"
+    plan.write_text(text)
+    log = d / "tight.mcap"
+    r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan), "--log", str(log)],
                        cwd=ROOT, capture_output=True, text=True, timeout=180)
     return log, r
 
@@ -46,9 +55,9 @@ def test_a_job_that_misses_its_tolerance_says_so_and_exits_3(not_met) -> None:
     log, r = not_met
     assert r.returncode == 3, r.stderr[-2000:]
     end = _job_end(log)
-    assert end["outcome"] == "done" and end["verdict"] == "not_met" and end["tolerance_mm"] == 1.5
-    assert end["final_max_error_mm"] >= 1.5
-    line = f"tolerance NOT met: max error {end['final_max_error_mm']:.2f} mm >= tolerance 1.5 mm"
+    assert end["outcome"] == "done" and end["verdict"] == "not_met" and end["tolerance_mm"] == TOLERANCE
+    assert end["final_max_error_mm"] >= TOLERANCE and end["cycles"] == 6
+    line = f"tolerance NOT met: max error {end['final_max_error_mm']:.2f} mm >= tolerance {TOLERANCE:g} mm"
     assert f"verdict: {line}" in r.stdout  # the summary
     assert f": done; {line}" in r.stderr  # the last progress line
 
@@ -59,7 +68,7 @@ def test_audit_json_has_the_verdict(not_met, capsys) -> None:
     s = json.loads(out)
     # Integrity and verdict are separate: a whole, honest log of a part that missed its tolerance.
     assert code == 0 and s["integrity_ok"]
-    assert s["verdict"] == "not_met" and s["tolerance_met"] is False and s["tolerance_mm"] == 1.5
+    assert s["verdict"] == "not_met" and s["tolerance_met"] is False and s["tolerance_mm"] == TOLERANCE
     assert s["verdict_source"] == "job end"
     code, out, _ = run_cli(["audit", log], capsys)
     assert "verdict   tolerance NOT met" in out and "log check COMPLETE; integrity OK" in out

@@ -275,7 +275,12 @@ class _Probe:
         self.started = threading.Event()
         self.out = FaultOutcome(case, None, "", "", Path(), None)
         self._lock = threading.Lock()
-        self.bus = Bus(BusConfig.client(ep), cell_id, "faultprobe").open()
+        # The dry run's bus admits only the identities its launcher made: listen as its viewer.
+        from cellrt import authority
+
+        found = authority.find_config("viewer", cell_id, ep)
+        self.bus = Bus(BusConfig.from_file(found) if found is not None else BusConfig.client(ep), cell_id,
+                       "faultprobe").open()
         try:
             self.bus.subscribe(topics.RUNTIME_TRANSITION, m.StateTransition, self._on_transition)
             self.bus.subscribe(f"cell/{cell_id}/*/{topics.FAULT_NAME}", m.Fault, self._on_fault)

@@ -25,6 +25,11 @@ from faultcheck import STOP_AFTER_FAULT_MS, check_job_faulted
 
 from cellrt.benchmarks.faults import CAPTURE_FRAMES, FORCE_LIMIT, FaultCase, fault_plan, run_fault_job
 
+# The paper's planning and update settings (the shipped plan's are the safe-side approach): the
+# infeasibility below is a property of OSQP's precision on the trajectory these settings make.
+PAPER_METHOD = {'method = "safe"': 'method = "paper"', "error_trigger_mm = 0.2": "error_trigger_mm = 3.0",
+                "exclude_h2 = true": "exclude_h2 = false"}
+
 
 def run_device_fault(tmp_path, replace: dict[str, str], seed: int = 2):
     plan = fault_plan(tmp_path, replace=replace)
@@ -59,7 +64,7 @@ def test_force_over_the_limit(tmp_path):
 @pytest.mark.timeout(60)
 def test_mpc_infeasible_mid_job(tmp_path):
     fine = "end_margin_mm = 0.5\nmax_change_mm = 5e-5"
-    out = run_device_fault(tmp_path, {"end_margin_mm = 0.5": fine + '\nsolver = "osqp"'}, seed=5)
+    out = run_device_fault(tmp_path, {"end_margin_mm = 0.5": fine + '\nsolver = "osqp"', **PAPER_METHOD}, seed=5)
     fault = check_job_faulted(out, "MPC")
     assert fault["state"] == "plan", fault
     assert "MPC infeasible: first move: envelope conflicts with change bound" in fault["cause"], fault

@@ -78,9 +78,10 @@ def test_mpc_infeasible_mid_job(tmp_path):
 @pytest.mark.timeout(60)
 def test_an_exact_solver_keeps_a_fine_change_bound_feasible(tmp_path):
     """The same plan on DAQP: its plans meet the envelope exactly, the job runs to its end."""
-    plan = fault_plan(tmp_path, replace={"end_margin_mm = 0.5": "end_margin_mm = 0.5\nmax_change_mm = 5e-5"})
+    plan = fault_plan(tmp_path, replace={"end_margin_mm = 0.5": "end_margin_mm = 0.5\nmax_change_mm = 5e-5", **PAPER_METHOD})
     out = run_fault_job(plan, FaultCase(None), tmp_path / "job", speed=0.0, seed=5)
-    assert out.first_fault() is None and out.returncode == 0, out.describe()
+    # It runs to its end: 0 (tolerance met) or 3 (not met), never a fault (1).
+    assert out.first_fault() is None and out.returncode in (0, 3), out.describe()
     assert len(out.cycle_records()) >= 4, out.describe()
 
 

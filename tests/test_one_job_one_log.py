@@ -43,7 +43,7 @@ def test_two_dry_runs_started_in_the_same_second_write_two_complete_logs(tmp_pat
                 p.kill()
                 p.wait()
     for p, (_out, err) in zip(procs_, outs, strict=True):
-        assert p.returncode == 0, err[-2000:]
+        assert p.returncode in (0, 3), err[-2000:]  # ran to its end: tolerance met (0) or not (3)
     logs = sorted((tmp_path / "logs").glob("*.mcap"))
     assert len(logs) == 2, sorted((tmp_path / "logs").iterdir())
     ids = set()

@@ -117,4 +117,4 @@ def test_fake_vicon_speaks_first_and_answers_frame_requests():
             k, n = struct.unpack_from("<II", body, i)
             kinds.append(k)
             i += 8 + n
-        assert kinds == [1, 2, 5, 6]  # StreamInfo, SubjectInfo, FrameInfo, LabeledRecons
+        assert kinds == [1, 2, 5, 6, 7]  # StreamInfo, SubjectInfo, FrameInfo, LabeledRecons, UnlabeledRecons

@@ -34,7 +34,7 @@ def test_a_clean_protocol_level_dry_run_has_no_fault_in_its_log(tmp_path):
     log = tmp_path / "job.mcap"
     r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan), "--devices", "protocol", "--log",
                         str(log), "--quiet"], capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode in (0, 3), r.stderr[-3000:]  # one cycle: it ends, tolerance met or not
     by, st = read_log(log)
     assert st is not None and st.complete, st
     assert by.get("JobEnd") and by["JobEnd"][0]["outcome"] == "done"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Build a pyvicon-datastream wheel without the internet (LIBRARIES.md: pyvicon-datastream 0.2.4).
+# Build a pyvicon-datastream wheel without the internet (docs/libraries.md, pyvicon-datastream).
 #
 #   bash scripts/build-pyvicon.sh [WHEEL_DIR]      (default: .wheels/ in the repository)
 #

@@ -185,7 +185,8 @@ def test_a_node_is_held_to_its_role(cell):
             s.close()
     time.sleep(0.3)
     assert heard == [], heard
-    assert True not in recorder_seen and "recorder" not in rt.alive_nodes()
+    assert not any(recorder_seen), recorder_seen  # no forged recorder token was ever seen alive
+    assert "recorder" not in rt.alive_nodes()
     assert backends["arm"].moves == [] and backends["vicon"].moves == []
     # The runtime's commands still reach the one real arm.
     job = Commander(rt, "job-1")

@@ -30,6 +30,7 @@ from typing import Any
 
 from cellrt import topics
 from cellrt.errors import BadInput, BusError
+from cellrt.jobfile import process_alive as _alive
 
 RUNTIME_DIR_ENV = "CELLRT_RUNTIME_DIR"
 INDEX = "cell.json"
@@ -207,16 +208,6 @@ class CellCredentials:
 
     def __exit__(self, *exc: object) -> None:
         self.remove()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _remove_stale(base: Path) -> None:

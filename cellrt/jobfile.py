@@ -98,7 +98,8 @@ def _write(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process with this id exists (a launcher that left its file behind has not)."""
     if pid <= 0:
         return False
     try:
@@ -140,7 +141,7 @@ def running() -> list[Entry]:
         if not isinstance(data, dict) or not isinstance(data.get("endpoint"), str):
             continue
         e = Entry(p, data)
-        if not _alive(e.pid):
+        if not process_alive(e.pid):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
             continue

@@ -74,17 +74,17 @@ def replay_main(args: argparse.Namespace) -> int:
 
 
 def export_main(args: argparse.Namespace) -> int:
-    from cellrt import export
+    from cellrt import training_set
 
     def note(line: str) -> None:
         sys.stderr.write(f"cellrt export: {line}\n")
 
-    data = export.dataset_from_logs(args.logs, strict=args.strict, note=note)
+    data = training_set.dataset_from_logs(args.logs, strict=args.strict, note=note)
     target = args.npz or args.csv
     if args.npz:
-        export.write_npz(args.npz, data)
+        training_set.write_npz(args.npz, data)
     else:
-        export.write_csv(args.csv, data)
+        training_set.write_csv(args.csv, data)
     note(f"wrote {target}: {data.n_parts} parts x {data.n_cycles} cycles")
     return 0
 

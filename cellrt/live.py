@@ -2,7 +2,7 @@
 
 Every bus sample goes to a Foxglove WebSocket channel with the log's topic and schema (so one
 layout, docs/foxglove-layout.json, works on the live bridge and on a log file alike), plus the
-Foxglove extras of cellrt/export.py (the strip in 3D against its target, a readable log).
+Foxglove extras of cellrt/foxglove.py (the strip in 3D against its target, a readable log).
 
 With `--operator` the bridge also joins the bus as the operator (with the operator's credentials:
 only a bridge that holds the operator's role can ask anything of the job) and offers
@@ -28,7 +28,7 @@ from msgspec import Meta
 from cellrt import messages as m
 from cellrt import topics
 from cellrt.errors import BadInput, CellrtError
-from cellrt.export import ChannelSpec, FoxgloveMapper, channel_spec
+from cellrt.foxglove import ChannelSpec, FoxgloveMapper, channel_spec
 
 if TYPE_CHECKING:
     import argparse

@@ -60,7 +60,7 @@ LOG_FILE_MODE = 0o600
 _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description": "a payload of unknown type"})
 
 
-# Types that get a Foxglove view (cellrt.export.FoxgloveMapper) or attach the twin (JobMetadata).
+# Types that get a Foxglove view (cellrt.foxglove.FoxgloveMapper) or attach the twin (JobMetadata).
 _FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata",
                              "OperatorEvent"})
 
@@ -244,9 +244,9 @@ class Recorder:
         """Load what the Foxglove view needs now (numpy, the geometry) rather than on the writer thread at a
         job's first capture, where it held the log a second behind the job on a loaded machine."""
         try:
-            from cellrt import export, geometry  # noqa: F401
+            from cellrt import foxglove, geometry  # noqa: F401
 
-            self._fox_mapper = export.FoxgloveMapper()
+            self._fox_mapper = foxglove.FoxgloveMapper()
         except Exception as e:  # the view is optional; the data is not
             log.warning("no Foxglove view: %s", e)
 
@@ -364,24 +364,24 @@ class Recorder:
             with contextlib.suppress(Exception):
                 token.undeclare()
 
-    # --- Foxglove extras (the mapping lives in cellrt.export; kept apart from the write path above) ---
+    # --- Foxglove extras (the mapping lives in cellrt.foxglove; kept apart from the write path above) ---
 
     def _foxglove_extras(self, r: Received) -> None:
         """foxglove.Log / foxglove.SceneUpdate channels beside the bus channels, and the twin file attached."""
         if r.type_name not in _FOXGLOVE_TYPES:  # the hot path: most samples have no Foxglove view
             return
         try:
-            from cellrt import export
+            from cellrt import foxglove
 
             mapper = getattr(self, "_fox_mapper", None)
             if mapper is None:
-                mapper = self._fox_mapper = export.FoxgloveMapper()
+                mapper = self._fox_mapper = foxglove.FoxgloveMapper()
             type_name = r.type_name
             for fm in mapper.map(r.key, type_name, r.payload, r.recv_ns):
                 if fm.schema_name not in self.sink._schemas:
                     self.sink._schemas[fm.schema_name] = self.sink._writer.register_schema(
                         name=fm.schema_name, encoding="jsonschema",
-                        data=json.dumps(export.FOXGLOVE_SCHEMAS[fm.schema_name]).encode(),
+                        data=json.dumps(foxglove.FOXGLOVE_SCHEMAS[fm.schema_name]).encode(),
                     )
                 self.sink.write(fm.topic, fm.schema_name, fm.data, r.recv_ns, _stamp(r))
         except (OSError, MemoryError):  # the file itself failed: that is the writer failing
@@ -397,7 +397,7 @@ class Recorder:
             log.error("the job's twin (hash %s) is not the twin this recorder was given (%s): not attached",
                       job.twin_hash[:12], content_hash[:12])
             return
-        from cellrt.export import TWIN_ATTACHMENT
+        from cellrt.twin.twinfile import TWIN_ATTACHMENT
 
         # The writer puts an attachment straight into the file, ahead of the open chunk: close that
         # chunk first, so the job's first messages are on disk before the ~1 MB of twin.
@@ -448,8 +448,8 @@ class Recorder:
 def _read_twin(path: Path) -> tuple[bytes, str] | None:
     """The twin file's bytes and content hash, or None when it is too large to attach (the log then
     names it by hash only). A twin that does not load is the launcher's bad input."""
-    from cellrt.export import TWIN_ATTACH_MAX_BYTES
     from cellrt.twin import twinfile
+    from cellrt.twin.twinfile import TWIN_ATTACH_MAX_BYTES
 
     content_hash = twinfile.file_hash(path)
     data = path.read_bytes()

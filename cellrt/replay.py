@@ -25,7 +25,7 @@ import numpy as np
 
 from cellrt.audit import JobLog, read_log
 from cellrt.errors import BadInput
-from cellrt.export import TWIN_ATTACHMENT
+from cellrt.twin.twinfile import TWIN_ATTACHMENT
 
 # --- inputs -------------------------------------------------------------------------------
 

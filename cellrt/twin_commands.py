@@ -57,8 +57,9 @@ def register(sub) -> None:
 def train_main(args) -> int:
     import msgspec
 
+    from cellrt import training_set
     from cellrt.errors import BadInput
-    from cellrt.twin import dataset, train, twinfile
+    from cellrt.twin import train, twinfile
 
     cfg = train.load_config(args.config)
     if args.seed is not None:
@@ -70,7 +71,7 @@ def train_main(args) -> int:
         raise BadInput(
             str(out), "is a directory; --out names the twin file to write (e.g. plans/twins/default.twin.npz)"
         )
-    data = dataset.load(args.data)
+    data = training_set.load(args.data)
     try:
         train.check_sizes(data, cfg)
     except BadInput as e:  # it says "DATA": name the file(s) the parts came from instead

@@ -23,9 +23,6 @@ LAUNCHERS = {
     "cellrt.benchmarks.": ("fakes.", "drivers."),
 }
 
-# export.py still mixes the training-set export and the Foxglove mapper (the live bridge is
-# cellrt/live.py): the dataset loader reads logs through it, the one cycle left; no module may join it.
-KNOWN_CYCLES = [["cellrt.export", "cellrt.twin.dataset"]]
 
 
 def _allowed(importer: str, imported: str) -> bool:
@@ -51,10 +48,9 @@ def test_drivers_never_import_fakes():
     assert not bad, "\n".join(bad)
 
 
-def test_no_new_import_cycles():
+def test_no_import_cycles():
     cycles = import_graph.build().cycles()
-    new = [c for c in cycles if c not in KNOWN_CYCLES]
-    assert not new, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in new)
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_the_graph_sees_lazy_imports_and_cycles(tmp_path):

@@ -167,7 +167,7 @@ def test_third_party_mcap_checker(log) -> None:
 
 
 def test_live_channel_mapping_matches_the_log(log) -> None:
-    from cellrt.export import FoxgloveMapper, channel_spec
+    from cellrt.foxglove import FoxgloveMapper, channel_spec
 
     st = LogState(path=log)
     msgs = list(iter_log(log, st))
@@ -195,7 +195,7 @@ def test_live_bridge_serves_the_log_channels(log) -> None:
     import foxglove
 
     from cellrt.bus import Received
-    from cellrt.export import channel_spec
+    from cellrt.foxglove import channel_spec
     from cellrt.live import LiveBridge
 
     ctx = foxglove.Context()

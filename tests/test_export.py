@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_audit_support import dry_run_log, run_cli
 
-from cellrt import audit
+from cellrt import audit, training_set
 from cellrt.twin import dataset, twinfile
 
 TINY = {"n_obs": 8, "hidden_enc": [8], "hidden_dec": [8], "epochs": 3, "val_parts": 1, "batch_size": 8,
@@ -89,7 +89,7 @@ def test_export_then_train_and_train_from_logs(logs, tmp_path, capsys) -> None:
     code, _, err = run_cli(["train", *copies, "--out", tmp_path / "b.twin.npz", "--config", cfg, "--quiet"], capsys)
     assert code == 0, err
     twin = twinfile.load(tmp_path / "b.twin.npz")
-    assert twin.header["data_hash"] == dataset.load(copies).source_hash
+    assert twin.header["data_hash"] == training_set.load(copies).source_hash
     # Logs of different lengths: `cellrt train` refuses in one line (export truncates instead).
     if len({len(audit.audit(p)[0]["cycles"]) for p in logs}) > 1:
         code, _, err = run_cli(["train", *logs, "--out", tmp_path / "c.twin.npz", "--config", cfg], capsys)

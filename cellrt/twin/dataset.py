@@ -7,15 +7,16 @@
   gives the same hash); stored in the twin file as the training data's identity;
 - names: one label per part ("file.npz#3" or the file's own `names` array).
 
-`load(paths)` dispatches on the file suffix: `.npz`, and `.mcap` job logs (one part per log,
-through `cellrt.export.load_mcap`); `register_loader(suffix, func)` adds others.
+`load(paths, loaders)` dispatches on the file suffix; by default it reads `.npz` files only.
+Job logs are read by cellrt.training_set, which passes its `.mcap` loader: the twin package
+never imports the log code, which depends on it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,37 +113,27 @@ def load_npz(path: Path) -> Dataset:
     return Dataset(X, U, content_hash(X, U), names)
 
 
-def load_mcap(path: Path) -> Dataset:
-    from cellrt.export import load_mcap as from_log  # lazy: the log reader only when a log is given
-
-    return from_log(path)
-
-
 Loader = Callable[[Path], Dataset]
-LOADERS: dict[str, Loader] = {".npz": load_npz, ".mcap": load_mcap}
+LOADERS: Mapping[str, Loader] = {".npz": load_npz}
 
 
-def register_loader(suffix: str, loader: Loader) -> None:
-    LOADERS[suffix.lower()] = loader
-
-
-def load_one(path: str | Path) -> Dataset:
+def load_one(path: str | Path, loaders: Mapping[str, Loader] = LOADERS) -> Dataset:
     path = Path(path)
     if not path.exists():
         raise BadInput(str(path), "no such file")
     suffix = path.suffix.lower()
-    loader = LOADERS.get(suffix)
+    loader = loaders.get(suffix)
     if loader is None:
-        known = ", ".join(sorted(LOADERS))
+        known = ", ".join(sorted(loaders))
         raise BadInput(str(path), f"unsupported data file type {suffix or '(none)'!r}; supported: {known}")
     return loader(path)
 
 
-def load(paths: Sequence[str | Path]) -> Dataset:
+def load(paths: Sequence[str | Path], loaders: Mapping[str, Loader] = LOADERS) -> Dataset:
     """Load and concatenate datasets (all must have the same number of cycles N)."""
     if not paths:
         raise BadInput("DATA", "no data files given")
-    sets = [load_one(p) for p in paths]
+    sets = [load_one(p, loaders) for p in paths]
     n = sets[0].n_cycles
     for p, d in zip(paths, sets, strict=True):
         if d.n_cycles != n:

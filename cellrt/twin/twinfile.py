@@ -37,6 +37,10 @@ from cellrt.twin.lift import Twin, mlp_names
 FORMAT = "cellrt-twin"
 VERSION = 1
 SUFFIX = ".twin.npz"
+# The name the recorder attaches a job's twin file under in its log (for `cellrt replay`), and the
+# size from which it names the twin by hash only, so a huge twin cannot swell every log.
+TWIN_ATTACHMENT = "twin.npz"
+TWIN_ATTACH_MAX_BYTES = 5 * 1024 * 1024
 _HEADER = "__header__"
 _HASH = "__sha256__"
 

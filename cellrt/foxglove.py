@@ -1,134 +1,24 @@
-"""Logs out to other tools: a training set (`cellrt export`, `cellrt train LOG.mcap`), Foxglove
-channels (in the log and live), and the live Foxglove bridge (`cellrt live`).
+"""Foxglove channels for the log and the live bridge (`cellrt live`, cellrt/live.py).
 
-Training set: one part per log (job). X (parts, N+1, 8) mm is the measured shape before
-cycle 1 and after each of N cycles; U (parts, N, 20) mm the toolpath applied in each cycle,
-both from the runtime's cycle records (only whole cycles: a cut-off log gives the cycles
-that finished). Logs with different cycle counts (a job that reached its tolerance early,
-or was cut off): every part is truncated to the common (smallest) count, and what was cut
-is said on stderr; `--strict` refuses instead. `cellrt train a.mcap b.mcap` loads each log
-as its own part and, like any `cellrt train` input, refuses parts of different lengths.
-
-Foxglove: besides one channel per bus key with the message's own jsonschema (what the
-recorder writes), state transitions, faults, RLS updates and job ends also go on
-`cell/<id>/foxglove/log` as `foxglove.Log`, and the measured strip (markers, edges and
-midline in the coupon frame, metres) on `cell/<id>/foxglove/strip` as `foxglove.SceneUpdate`,
-so the strip can be watched in 3D (with the job's target, from its plan, beside it); operator events
-also go to the log channel. The same mapping feeds the recorder and `cellrt live`.
+Besides one channel per bus key with the message's own jsonschema (what the recorder writes),
+state transitions, faults, RLS updates and job ends also go on `cell/<id>/foxglove/log` as
+`foxglove.Log`, and the measured strip (markers, edges and midline in the coupon frame, metres)
+on `cell/<id>/foxglove/strip` as `foxglove.SceneUpdate`, so the strip can be watched in 3D (with
+the job's target, from its plan, beside it); operator events also go to the log channel. The
+same mapping feeds the recorder and `cellrt live`.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from cellrt import messages as m
 from cellrt import topics
 from cellrt.errors import BadInput
 
-if TYPE_CHECKING:
-
-    from cellrt.twin.dataset import Dataset
-
-# --- the training set ---------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Part:
-    name: str
-    X: list[list[float]]  # (N+1, 8)
-    U: list[list[float]]  # (N, 20)
-
-
-def part_from_log(path: str | Path) -> Part:
-    """One job's whole cycles; BadInput when the log has no complete forming cycle."""
-    from cellrt.audit import read_log
-
-    log = read_log(path)
-    where = str(log.path)
-    if 0 not in log.cycles:
-        raise BadInput(where, "no initial measurement (cycle 0) in the log: not a training part")
-    X = [list(log.cycles[0].measured_mm)]
-    U: list[list[float]] = []
-    k = 1
-    while k in log.cycles:
-        rec = log.cycles[k]
-        if rec.toolpath_mm is None:
-            raise BadInput(where, f"cycle {k}'s record holds no toolpath")
-        X.append(list(rec.measured_mm))
-        U.append(list(rec.toolpath_mm))
-        k += 1
-    later = [c for c in log.cycles if c > k]
-    if later:
-        raise BadInput(where, f"cycle {k} is missing but cycles {later} are in the log")
-    if not U:
-        raise BadInput(where, "no completed forming cycle in the log")
-    job = log.job.job_id if log.job else "?"
-    return Part(f"{log.path.name}#{job}", X, U)
-
-
-def dataset_from_logs(
-    paths: Sequence[str | Path], strict: bool = False, note: Callable[[str], None] | None = None
-) -> Dataset:
-    """The parts of several logs as one Dataset (the policy for unequal cycle counts: module doc)."""
-    import numpy as np
-
-    from cellrt.twin.dataset import Dataset, content_hash, validate
-
-    if not paths:
-        raise BadInput("LOG", "no logs given")
-    parts = [part_from_log(p) for p in paths]
-    n = min(len(p.U) for p in parts)
-    longer = [(str(path), len(p.U)) for path, p in zip(paths, parts, strict=True) if len(p.U) > n]
-    if longer:
-        shortest = next(str(path) for path, p in zip(paths, parts, strict=True) if len(p.U) == n)
-        if strict:
-            path, got = longer[0]
-            raise BadInput(path, f"has {got} cycles but {shortest} has {n} (--strict: all parts must have the same count)")
-        if note is not None:
-            note(f"parts truncated to the common {n} cycles ({shortest} has {n}): "
-                 + ", ".join(f"{p} ({c} -> {n})" for p, c in longer))
-    X = np.array([p.X[: n + 1] for p in parts], dtype=float)
-    U = np.array([p.U[:n] for p in parts], dtype=float)
-    validate(X, U, ", ".join(str(p) for p in paths))
-    return Dataset(X, U, content_hash(X, U), tuple(p.name for p in parts))
-
-
-def load_mcap(path: Path) -> Dataset:
-    """The `.mcap` loader of cellrt.twin.dataset: one log, one part."""
-    return dataset_from_logs([path])
-
-
-def write_npz(path: str | Path, data: Dataset) -> None:
-    from cellrt.twin.dataset import save_npz
-
-    try:
-        save_npz(path, data)
-    except OSError as e:
-        raise BadInput(str(path), f"cannot write ({e.strerror or e})") from None
-
-
-def write_csv(path: str | Path, data: Dataset) -> None:
-    """One row per part and cycle: x1..x8 after the cycle, z1..z20 of its toolpath (empty for cycle 0)."""
-    import csv
-
-    head = ["part", "name", "cycle", *(f"x{i}_mm" for i in range(1, 9)), *(f"z{i}_mm" for i in range(1, 21))]
-    try:
-        with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(head)
-            for i, name in enumerate(data.names):
-                for k in range(data.X.shape[1]):
-                    u = [repr(float(v)) for v in data.U[i, k - 1]] if k > 0 else [""] * data.U.shape[2]
-                    w.writerow([i, name, k, *(repr(float(v)) for v in data.X[i, k]), *u])
-    except OSError as e:
-        raise BadInput(str(path), f"cannot write ({e.strerror or e})") from None
-
-
-# --- Foxglove schemas and the mapping -----------------------------------------------------
 # Only the parts of Foxglove's well-known schemas that we fill in (field names as published).
 
 
@@ -366,11 +256,3 @@ def _messages_for(cell: str, msg: m.Message, target_mm: list[float] | None = Non
 def _scene(cell: str, entities: list[dict[str, Any]]) -> FoxgloveMessage:
     return FoxgloveMessage(f"cell/{cell}/foxglove/strip", "foxglove.SceneUpdate",
                            json.dumps({"deletions": [], "entities": entities}).encode())
-
-
-# --- the twin file, attached to the log by the recorder (from the file its launcher named) ----
-
-TWIN_ATTACHMENT = "twin.npz"
-TWIN_ATTACH_MAX_BYTES = 5 * 1024 * 1024
-
-

@@ -9,7 +9,10 @@ user/password authentication and the access rules on the router (cellrt/authorit
 with two bench identities that may only ping and echo). Baselines in the same run: the
 same 100 B round trip on a router without authentication or rules (what security
 costs), with no CPU wake-latency request (cellrt/cpu_latency.py: what the nodes hold by
-default), and one hop with no router between the two processes.
+default), one hop with no router between the two processes, and the floor: the same
+round trip between three processes that use eclipse-zenoh alone (no cellrt code at all:
+a plain router, a plain echo, a plain pinger), which is what the library costs on this
+machine. `cellrt_overhead_x` is the headline over that floor.
 """
 
 from __future__ import annotations
@@ -46,10 +49,60 @@ def _echo(ep: str, config: str = "") -> None:
         pong.undeclare()
 
 
+def _bare_config(ep: str, mode: str):
+    """A zenoh config with nothing of cellrt in it: `mode` on `ep`, no scouting."""
+    import json
+
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([ep]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return cfg
+
+
+def _bare(role: str, ep: str) -> None:
+    """The floor's router or echo: eclipse-zenoh only, stopped by SIGTERM (the session closes
+    in `with`, since a process that exits with an open session hangs)."""
+    import signal
+
+    import zenoh
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(_bare_config(ep, "router" if role == "bare-router" else "client")) as s:
+        if role == "bare-echo":
+            pong = s.declare_publisher(f"cell/{CELL}/echo/pong")
+            s.declare_subscriber(f"cell/{CELL}/echo/ping", lambda x: pong.put(x.payload))
+        print("ready", flush=True)
+        stop.wait()
+
+
+def _bare_rtt(report, n: int) -> list[float]:
+    import zenoh
+
+    ep = procs.free_endpoint()
+    router = procs.spawn("-m", "cellrt.benchmarks.bus", "bare-router", ep, env=NO_REQUEST)
+    with procs.children(router):
+        procs.wait_listening(ep)
+        echo = procs.spawn("-m", "cellrt.benchmarks.bus", "bare-echo", ep, env=NO_REQUEST)
+        with procs.children(echo):
+            if echo.stdout.readline().strip() != b"ready":
+                raise RuntimeError("bare echo did not start")
+            report("bus: 100 B round trips, eclipse-zenoh alone (the floor)")
+            with zenoh.open(_bare_config(ep, "client")) as s:
+                return _ping_pong(s, 100, n)
+
+
 def _rtt(bus: Bus, size: int, n: int) -> list[float]:
+    return _ping_pong(bus.session, size, n)
+
+
+def _ping_pong(session, size: int, n: int) -> list[float]:
     got = threading.Event()
-    bus.session.declare_subscriber(f"cell/{CELL}/echo/pong", lambda s: got.set())
-    ping = bus.session.declare_publisher(f"cell/{CELL}/echo/ping")
+    sub = session.declare_subscriber(f"cell/{CELL}/echo/pong", lambda s: got.set())
+    ping = session.declare_publisher(f"cell/{CELL}/echo/ping")
     payload = b"x" * size
     for _ in range(50):  # warm the route
         got.clear()
@@ -64,6 +117,7 @@ def _rtt(bus: Bus, size: int, n: int) -> list[float]:
             raise RuntimeError("echo did not answer within 2 s")
         out.append((time.perf_counter_ns() - t0) / 1e3)
     ping.undeclare()
+    sub.undeclare()
     return out
 
 
@@ -109,6 +163,7 @@ def run(report) -> dict[str, float]:
     # The baseline first, while no process of this run holds a request (the kernel honours the
     # strictest holder on the machine: another cell process running now would blur it).
     free = _through_router(report, [("100 B, no wake-latency request", 100, 3000)], NO_REQUEST)
+    floor = _bare_rtt(report, 3000)
     held = _through_router(report, [("100 B", 100, 3000), ("20 kB", 20_000, 1000)], None)
     open_bus = _through_router(report, [("100 B, unauthenticated", 100, 3000)], None, secured=False)
     # One hop: the pinger itself hosts the router.
@@ -134,9 +189,13 @@ def run(report) -> dict[str, float]:
         "wake_request_speedup_x": procs.percentile(base, 50) / procs.percentile(small, 50),
         "wake_request_held": int(request is not None),
         "rtt_100B_direct_p50_us": procs.percentile(direct, 50),
+        "rtt_100B_bare_zenoh_p50_us": procs.percentile(floor, 50),
+        "cellrt_overhead_x": procs.percentile(small, 50) / procs.percentile(floor, 50),
     }
 
 
 if __name__ == "__main__":
     if sys.argv[1] == "echo":
         _echo(sys.argv[2], sys.argv[3] if len(sys.argv) > 3 else "")
+    elif sys.argv[1] in ("bare-router", "bare-echo"):
+        _bare(sys.argv[1], sys.argv[2])

@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 from cellrt import authority, cpu_latency
 from cellrt.benchmarks import procs
@@ -159,7 +160,18 @@ def _through_router(report, sizes: list[tuple[str, int, int]], env: dict[str, st
     return out
 
 
+def idle_driver() -> str:
+    """The kernel's CPU idle driver: what the wake-latency request can act on. `haltpoll` or
+    `intel_idle` have states to keep the CPUs out of; `none` (a VM whose guest only halts)
+    has nothing, so the request cannot shorten a wake-up there."""
+    try:
+        return Path("/sys/devices/system/cpu/cpuidle/current_driver").read_text().strip() or "none"
+    except OSError:
+        return "unknown"
+
+
 def run(report) -> dict[str, float]:
+    report(f"bus: CPU idle driver {idle_driver()}")
     # The baseline first, while no process of this run holds a request (the kernel honours the
     # strictest holder on the machine: another cell process running now would blur it).
     free = _through_router(report, [("100 B, no wake-latency request", 100, 3000)], NO_REQUEST)

@@ -44,7 +44,7 @@ from cellrt import messages as m
 from cellrt import verdict as verdicts
 from cellrt.errors import BadInput
 from cellrt.logread import MCAP_MAGIC, LogState, iter_log, open_regular
-from cellrt.machine import CYCLE_STATES, TERMINAL, check_sequence
+from cellrt.machine import CYCLE_STATES, TERMINAL, State, check_sequence
 
 # Decoded by type name; a Snapshot or Toolpath only on the runtime's own topic (the driver's
 # copies and the high-rate streams are never decoded).
@@ -56,7 +56,7 @@ _DECODED: dict[str, type[m.Message]] = {
     )
 }
 _TOPIC_SUFFIX = {"Snapshot": "/runtime/measured", "Toolpath": "/arm/toolpath"}
-INITIAL_STATES = ("preflight", "capture")
+INITIAL_STATES = (State.PREFLIGHT, State.CAPTURE)
 # What an interrupted job leaves (its runtime died, the recorder closed the log): a problem for the
 # audit, and exactly what `cellrt resume` is for.
 NO_JOB_END = "the file was closed but the job's end is not in it (the recorder stopped first)"
@@ -297,7 +297,7 @@ def state_problems(log: JobLog) -> list[str]:
     if not trs:
         return ["no state transitions in the log"] if log.job is not None and not log.state.truncated else []
     problems: list[str] = []
-    if trs[0].source != "idle":
+    if trs[0].source != State.IDLE:
         problems.append(f"the first transition starts in {trs[0].source!r}, not 'idle'")
     for prev, t in zip(trs, trs[1:], strict=False):
         if t.source != prev.dest:
@@ -312,7 +312,7 @@ def state_problems(log: JobLog) -> list[str]:
         problems.append(f"the initial capture did not run as {' -> '.join(INITIAL_STATES)} (got {' -> '.join(prefix) or 'nothing'})")
     for k in log.whole_cycles:
         seg = segments[k - 1] if k - 1 < len(segments) else []
-        got = [s for s in seg if s != "paused"]
+        got = [s for s in seg if s != State.PAUSED]
         if log.state.truncated and k >= len(segments) and got == list(CYCLE_STATES[: len(got)]):
             continue  # the cycle's last transitions went with the lost end of the file; its record survived
         if got != list(CYCLE_STATES):
@@ -326,12 +326,12 @@ def state_problems(log: JobLog) -> list[str]:
 
 def _segments(dests: list[str]) -> tuple[list[str], list[list[str]]]:
     """Split the entered states at every entry of `plan`: [initial states], [cycle 1's], [cycle 2's], ..."""
-    if "plan" not in dests:
+    if State.PLAN not in dests:
         return dests, []
-    i = dests.index("plan")
+    i = dests.index(State.PLAN)
     segments: list[list[str]] = []
     for s in dests[i:]:
-        if s == "plan":
+        if s == State.PLAN:
             segments.append([])
         segments[-1].append(s)
     return dests[:i], segments
@@ -406,7 +406,7 @@ def job_problems(log: JobLog) -> list[str]:
     if end is None:
         return problems
     last = log.transitions[-1].dest if log.transitions else None
-    want_state = {"done": "done", "aborted": "aborted", "faulted": "fault"}[end.outcome]
+    want_state = {"done": State.DONE, "aborted": State.ABORTED, "faulted": State.FAULT}[end.outcome]
     if last is not None and last in TERMINAL and last != want_state:
         problems.append(f"the JobEnd says {end.outcome!r} but the machine ended in {last!r}")
     if log.cycles and not log.state.crc_failures:

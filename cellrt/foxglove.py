@@ -18,6 +18,7 @@ from typing import Any
 from cellrt import messages as m
 from cellrt import topics
 from cellrt.errors import BadInput
+from cellrt.machine import State
 
 # Only the parts of Foxglove's well-known schemas that we fill in (field names as published).
 
@@ -230,7 +231,7 @@ def _messages_for(cell: str, msg: m.Message, target_mm: list[float] | None = Non
 
         return [_log(cell, ns, WARNING, topics.OPERATOR, operator_line(msg))]
     if isinstance(msg, m.StateTransition):
-        level = ERROR if msg.dest == "fault" else WARNING if msg.dest in ("paused", "aborted") else INFO
+        level = ERROR if msg.dest == State.FAULT else WARNING if msg.dest in (State.PAUSED, State.ABORTED) else INFO
         return [_log(cell, ns, level, topics.RUNTIME, f"cycle {msg.cycle}: {msg.source} -> {msg.dest} "
                      f"({msg.trigger}, {msg.elapsed_ms:.1f} ms in {msg.source})")]
     if isinstance(msg, m.Fault):

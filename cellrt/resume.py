@@ -28,10 +28,11 @@ import numpy as np
 from cellrt import messages as m
 from cellrt.errors import BadInput
 from cellrt.logread import LogState, iter_log
+from cellrt.machine import State
 
 # The states of a cycle after which the toolpath has run completely.
-_AFTER_RETURN = ("release", "capture", "update")
-_MOTION = ("stream", "return")
+_AFTER_RETURN = (State.RELEASE, State.CAPTURE, State.UPDATE)
+_MOTION = (State.STREAM, State.RETURN)
 
 
 @dataclass

@@ -28,10 +28,10 @@ from cellrt import __version__, cpu_latency, geometry, topics, verdict
 from cellrt import messages as m
 from cellrt.bus import Bus, LivenessWatch
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
-from cellrt.contracts import END_BOTH, END_FREE
+from cellrt.contracts import END_BOTH, END_FREE, PASS_FORWARD, PASS_RETURN
 from cellrt.cycle.controller import FormingController, Restored, toolpath_message
 from cellrt.errors import BadInput, CellrtError, JobFault
-from cellrt.machine import CycleModel, build
+from cellrt.machine import TERMINAL, CycleModel, State, Trigger, build
 from cellrt.plan import Plan
 from cellrt.planning import MpcError
 from cellrt.progress import PassWatch, operator_line
@@ -142,7 +142,7 @@ class Runtime(CycleModel):
         self._question_lock = threading.Lock()
         self._status: PassWatch | None = None
         self._entered = time.monotonic()
-        self._prev_state = "idle"
+        self._prev_state: str = State.IDLE.value
         self.machine = build(self, plan.state_timeouts(), after_state_change="_on_state_change")
         self.last_solve_ms = 0.0
         self._watch: LivenessWatch | None = None
@@ -190,7 +190,7 @@ class Runtime(CycleModel):
         )
         self._transition_ns = [self._transition_ns[1], tr.stamp_ns]
         self.bus.publish(topics.RUNTIME_TRANSITION, tr)
-        if self.state == "fault" and not self._fault_cause:
+        if self.state == State.FAULT and not self._fault_cause:
             cause = f"state {self.timed_out} timed out" if self.timed_out else "fault"
             self._raise_fault(cause, from_machine=True)
 
@@ -238,7 +238,7 @@ class Runtime(CycleModel):
             threading.Thread(target=self._stop_arm, name="abort-stop", daemon=True).start()
 
     def _on_node_lost(self, node: str) -> None:
-        if node in REQUIRED_NODES and self.result.outcome == "running" and self.state not in ("idle", "done"):
+        if node in REQUIRED_NODES and self.result.outcome == "running" and self.state not in (State.IDLE, State.DONE):
             self._raise_fault(f"{node} vanished from the bus", from_machine=False)
 
     def _on_device_fault(self, msg: m.Fault, key: str) -> None:
@@ -247,7 +247,7 @@ class Runtime(CycleModel):
         if msg.job_id not in ("", self.job_id):
             log.warning("ignored a fault of job %r on %s", msg.job_id, key)
             return
-        if msg.severity == "fault" and self.state not in ("idle", "done", "fault", "aborted"):
+        if msg.severity == "fault" and self.state not in (State.IDLE, *TERMINAL):
             self._raise_fault(f"{msg.node} reported {msg.cause}: {msg.detail}", from_machine=False)
 
     # --- faults ------------------------------------------------------------------------
@@ -306,14 +306,14 @@ class Runtime(CycleModel):
             self.result.outcome = "faulted"
             self._raise_fault(self._fault_cause or str(e), from_machine=False)
             self.result.fault = self._fault_cause
-            if self.state not in ("fault", "aborted", "done"):
-                self.fault()  # type: ignore[attr-defined]
+            if self.state not in TERMINAL:
+                self.fire(Trigger.FAULT)
         except BaseException as e:  # a bug or Ctrl-C: still a safe stop, still a closed log
             self.result.outcome = "aborted" if isinstance(e, KeyboardInterrupt) else "faulted"
             self._raise_fault(_reason_of(e), from_machine=False)
             self.result.fault = self._fault_cause
-            if self.state not in ("fault", "aborted", "done"):
-                self.fault()  # type: ignore[attr-defined]
+            if self.state not in TERMINAL:
+                self.fire(Trigger.FAULT)
             self._finish()
             raise
         self._finish()
@@ -322,8 +322,8 @@ class Runtime(CycleModel):
     def _aborted(self) -> None:
         self.result.outcome = "aborted"
         self.result.fault = "aborted by the operator"
-        if self.state not in ("aborted", "fault", "done"):
-            self.abort()  # type: ignore[attr-defined]
+        if self.state not in TERMINAL:
+            self.fire(Trigger.ABORT)
         self._stop_arm()
 
     def _finish(self) -> None:
@@ -378,62 +378,52 @@ class Runtime(CycleModel):
                 resumed_from=str(self.resume_point.log) if self.resume_point is not None else "",
             ),
         )
-        self.start()  # type: ignore[attr-defined]
+        self.fire(Trigger.START)
         self._preflight()
         self.progress(f"job {self.job_id}: preflight ok")
         self._report_wake_request()
         if self.resume_point is not None:
             self._resync(self.resume_point)
         else:
-            self.preflight_ok()  # type: ignore[attr-defined]
+            self.fire(Trigger.PREFLIGHT_OK)
             self._capture()
             self._record_cycle(None)
-            self.captured_initial()  # type: ignore[attr-defined]
+            self.fire(Trigger.CAPTURED_INITIAL)
         while True:
             self._check()
             if self._finished():
-                self.finish()  # type: ignore[attr-defined]
+                self.fire(Trigger.FINISH)
                 return
             self._plan()
             self._check()
             self.ctl.begin_cycle()  # from here on every transition belongs to the cycle being formed
             if self._pause.is_set():
                 req = self._last_request
-                self.pause()  # type: ignore[attr-defined]
+                self.fire(Trigger.PAUSE)
                 self._operator_event("pause", "paused", req.reason if req else "", req.who if req else "",
                                      req.via if req else "")
                 self.progress("paused: waiting for `cellrt ctl resume` (or abort)")
                 self._resume.wait()
                 self._check()
-                self.resume()  # type: ignore[attr-defined]
+                self.fire(Trigger.RESUME)
                 req = self._last_request
                 self._operator_event("resume", "resumed", req.reason if req else "", req.who if req else "",
                                      req.via if req else "")
             else:
-                self.planned()  # type: ignore[attr-defined]
+                self.fire(Trigger.PLANNED)
             self._motion()
             self._capture()
-            self.captured()  # type: ignore[attr-defined]
+            self.fire(Trigger.CAPTURED)
             self._update()
-            self.updated()  # type: ignore[attr-defined]
+            self.fire(Trigger.UPDATED)
 
     def _resync(self, point: ResumePoint) -> None:
         """Before any motion of a resumed job: home, re-grip, release, re-capture, and check the strip
         is where the log says it is (or where the interrupted toolpath must have put it)."""
         self.progress(f"resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
-        self.rehome()  # type: ignore[attr-defined]
-        self._before_motion()
-        self.arm.home(timeout_s=self._device_timeout("home"))
-        self._check()
-        self.homed()  # type: ignore[attr-defined]
-        self._before_motion()
-        self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
-        self._check()
-        self.regripped()  # type: ignore[attr-defined]
-        self._before_motion()
-        self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
-        self._check()
-        self.released()  # type: ignore[attr-defined]
+        self.fire(Trigger.REHOME)
+        self._home_and_grip(then=Trigger.REGRIPPED)  # no pass: the strip goes straight to its release
+        self._release()
         last = self.ctl.x
         assert last is not None
         full = point.executed == "full" and point.interrupted_prediction is not None and point.interrupted_toolpath is not None
@@ -456,12 +446,12 @@ class Runtime(CycleModel):
             if not yes:
                 raise JobFault(f"resume: the strip is {off:.2f} mm from {what} (limit {limit} mm); not continuing")
         if full:
-            self.captured()  # type: ignore[attr-defined]
+            self.fire(Trigger.CAPTURED)
             self._update()
-            self.updated()  # type: ignore[attr-defined]
+            self.fire(Trigger.UPDATED)
         else:
             # The strip as it is now is the state to plan from; the cycle count stays.
-            self.captured_initial()  # type: ignore[attr-defined]
+            self.fire(Trigger.CAPTURED_INITIAL)
 
     def _confirm(self, question: str) -> bool:
         """Ask the operator: at the terminal (or the command line's standing answer), else, for up to
@@ -479,7 +469,7 @@ class Runtime(CycleModel):
                              question=question)
         self.progress(f"waiting up to {self.confirm_wait_s:g} s for the operator's answer (Foxglove: cellrt/confirm)")
         # The strip was just captured: the wait runs in `capture`, whose timeout must not end it.
-        got = self._answered.wait(max(0.0, min(self.confirm_wait_s, self._timeout("capture") - 1.0)))
+        got = self._answered.wait(max(0.0, min(self.confirm_wait_s, self._timeout(State.CAPTURE) - 1.0)))
         with self._question_lock:
             ans, self._question = self._answer, None
         if not got or ans is None:
@@ -514,7 +504,7 @@ class Runtime(CycleModel):
         return self.plan.state_timeouts()[state]
 
     def _preflight(self) -> None:
-        missing = self.bus.wait_for(set(REQUIRED_NODES), self._timeout("preflight") / 2)
+        missing = self.bus.wait_for(set(REQUIRED_NODES), self._timeout(State.PREFLIGHT) / 2)
         if missing:
             raise JobFault(f"preflight: not alive on the bus: {', '.join(sorted(missing))}")
         self._check()
@@ -529,7 +519,7 @@ class Runtime(CycleModel):
         self._check()
 
     def _capture(self) -> None:
-        t = self._device_timeout("capture")
+        t = self._device_timeout(State.CAPTURE)
         with self._watching("capture", self.plan.motion.capture_frames):
             snap = self.vicon.capture(self.plan.motion.capture_frames, timeout_s=t)
         self._check()
@@ -592,32 +582,39 @@ class Runtime(CycleModel):
     def _before_motion(self) -> None:
         self._log_written(self._transition_ns[0], f"{self.state} motion")
 
+    def _step(self, move: Callable[[], object], then: Trigger) -> None:
+        """One motion of a state: only with a working log, then the transition it completes (unless a
+        fault or an abort arrived while it ran)."""
+        self._before_motion()
+        move()
+        self._check()
+        self.fire(then)
+
+    def _home_and_grip(self, then: Trigger) -> None:
+        """home -> grip, and the transition out of `grip` (a cycle's pass, or a re-sync's release)."""
+        self._step(lambda: self.arm.home(timeout_s=self._device_timeout(State.HOME)), Trigger.HOMED)
+        self._step(lambda: self.gripper.grip(END_BOTH, timeout_s=self._device_timeout(State.GRIP)), then)
+
+    def _release(self) -> None:
+        self._step(lambda: self.gripper.release(END_FREE, timeout_s=self._device_timeout(State.RELEASE)),
+                   Trigger.RELEASED)
+
+    def _pass(self, direction: str, state: State, then: Trigger) -> None:
+        tp, limit = self._tp, self.plan.motion.force_limit_n
+
+        def run() -> None:
+            with self._watching("pass", direction, tp, limit):
+                self.arm.run_toolpath(tp, self._device_timeout(state), limit, direction)
+
+        self._step(run, then)
+
     def _motion(self) -> None:
-        tp = self._tp
-        self._before_motion()
-        self.arm.home(timeout_s=self._device_timeout("home"))
-        self._check()
-        self.homed()  # type: ignore[attr-defined]
-        self._before_motion()
-        self.gripper.grip(END_BOTH, timeout_s=self._device_timeout("grip"))
-        self._check()
-        self.gripped()  # type: ignore[attr-defined]
-        self.bus.publish(topics.ARM_TOOLPATH, tp)
-        limit = self.plan.motion.force_limit_n
-        self._before_motion()
-        with self._watching("pass", "forward", tp, limit):
-            self.arm.run_toolpath(tp, self._device_timeout("stream"), limit, "forward")
-        self._check()
-        self.streamed()  # type: ignore[attr-defined]
-        self._before_motion()
-        with self._watching("pass", "return", tp, limit):
-            self.arm.run_toolpath(tp, self._device_timeout("return"), limit, "return")
-        self._check()
-        self.returned()  # type: ignore[attr-defined]
-        self._before_motion()
-        self.gripper.release(END_FREE, timeout_s=self._device_timeout("release"))
-        self._check()
-        self.released()  # type: ignore[attr-defined]
+        """A cycle's motions: home, grip, the toolpath forward and back, release."""
+        self._home_and_grip(then=Trigger.GRIPPED)
+        self.bus.publish(topics.ARM_TOOLPATH, self._tp)
+        self._pass(PASS_FORWARD, State.STREAM, Trigger.STREAMED)
+        self._pass(PASS_RETURN, State.RETURN, Trigger.RETURNED)
+        self._release()
 
     def _update(self) -> None:
         """Compare with the prediction, adapt B if a trigger fires, record the cycle."""

@@ -106,3 +106,29 @@ def test_the_docs_diagram_is_the_machine_of_today(tmp_path):
     size = struct.unpack(">II", png[16:24])  # the IHDR chunk: width, height
     assert size == struct.unpack(">II", fresh.read_bytes()[16:24])
     assert size[0] <= 1000, f"{size[0]} px wide: unreadable at the README's width"
+
+
+def test_states_and_triggers_are_the_strings_the_log_carries():
+    """State and Trigger members equal their logged strings, so an old log's states compare equal to
+    them, and a trigger fired through `fire` is the transition the table names."""
+    assert [s.value for s in mc.STATES] == ["idle", "preflight", "capture", "plan", "home", "grip", "stream", "return",
+                                            "release", "update", "paused", "done", "fault", "aborted"]
+    assert mc.State.RETURN == "return" and f"{mc.State.FAULT}" == "fault"
+    model = Model()
+    mc.build(model, after_state_change="changed")
+    model.fire(mc.Trigger.START)
+    assert model.state == mc.State.PREFLIGHT and type(model.state) is str  # the machine holds plain strings
+    with pytest.raises(MachineError):
+        model.fire(mc.Trigger.HOMED)  # not a transition out of preflight
+    model.fire(mc.Trigger.FAULT)
+    assert model.entered == ["preflight", "fault"]
+    assert {t.value for t, _, _ in mc.TRANSITIONS} == {t.value for t in mc.Trigger}
+
+
+def test_an_old_logs_states_pass_the_enum_checks():
+    """The fixture log (recorded before the states were an enum) audits without a state problem."""
+    from cellrt.audit import read_log, state_problems
+
+    log = read_log(Path(__file__).parent / "fixtures" / "large-deformation-2026-12.mcap")
+    assert log.transitions and state_problems(log) == []
+    assert {t.dest for t in log.transitions} <= set(mc.STATES)

@@ -48,6 +48,7 @@ import psutil
 from cellrt import launch, topics
 from cellrt import messages as m
 from cellrt.logread import LogState, iter_log
+from cellrt.machine import State
 
 ROOT = Path(__file__).resolve().parents[2]
 BASE_PLAN = ROOT / "plans" / "large-deformation.toml"
@@ -604,8 +605,8 @@ def _percentile(xs: list[float], q: float) -> float:
 
 
 # Where the benchmark injects: kills in a motion, between motions and in a capture; hangs mid-pass.
-KILL_STATES = ("home", "stream", "capture")
-HANG_STATES = ("stream",)
+KILL_STATES = (State.HOME.value, State.STREAM.value, State.CAPTURE.value)
+HANG_STATES = (State.STREAM.value,)
 
 
 def run(report) -> dict[str, float]:

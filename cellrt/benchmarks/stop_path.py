@@ -26,6 +26,7 @@ from pathlib import Path
 from cellrt import launch, topics
 from cellrt import messages as m
 from cellrt.logread import LogState, iter_log
+from cellrt.machine import State
 
 ROOT = Path(__file__).resolve().parents[2]
 PLAN = ROOT / "plans" / "large-deformation.toml"
@@ -83,7 +84,7 @@ def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.
             cell.control("ur", "freeze")
 
         def on_transition(msg: m.StateTransition, key: str) -> None:
-            if msg.dest == "stream" and msg.cycle == 1 and not freeze_ns:
+            if msg.dest == State.STREAM and msg.cycle == 1 and not freeze_ns:
                 threading.Timer(delay_s, freeze).start()
 
         with Bus(BusConfig.client(ep), "cell1", "stopprobe") as probe:

@@ -13,7 +13,8 @@ import sys
 
 def register(sub) -> None:
     p = sub.add_parser("audit", help="summarise a job's log and check its integrity (complete, states, envelope, gaps)")
-    p.add_argument("log", metavar="LOG", help="an MCAP log (a cut-off .mcap.part is read up to its last complete chunk)")
+    p.add_argument("log", metavar="LOG", help="an MCAP log (a cut-off .mcap.part is read up to its last complete chunk), "
+                   "or a campaign folder (parts done, refused, faulted, missing; every part's log audited)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--report", metavar="DIR", help="also write a self-contained HTML report with figures into DIR")
     p.set_defaults(handler="cellrt.audit_commands:audit_main")
@@ -46,7 +47,16 @@ def register(sub) -> None:
 
 
 def audit_main(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from cellrt import audit
+
+    if Path(args.log).is_dir():
+        from cellrt import campaign
+
+        s = campaign.summary(args.log)
+        sys.stdout.write(json.dumps(s, allow_nan=False) + "\n" if args.json else campaign.format_summary(s))
+        return 0 if s["integrity_ok"] else 1
 
     summary, log = audit.audit(args.log)
     if args.report:

@@ -78,6 +78,14 @@ ROLES: dict[str, Role] = {
 }
 
 
+def fake_campaign_roles() -> dict[str, Role]:
+    """The table of a campaign on the fake cell: the runtime also asks the fake world for a fresh
+    coupon before each part (cellrt/sequence.py), standing in for the operator who loads one on the
+    cell. Only this launcher's own bus gets the extra rule; the cell's table stays as above."""
+    rt = ROLES[topics.RUNTIME]
+    return {**ROLES, topics.RUNTIME: Role(publish=rt.publish, command=(*rt.command, "plant/cmd"))}
+
+
 def access_control(cell_id: str, roles: dict[str, Role] | None = None, subject_key: str = "usernames") -> dict[str, Any]:
     """zenoh `access_control` for the router: each identity gets exactly its role."""
     roles = ROLES if roles is None else roles

@@ -31,6 +31,7 @@ BENCHMARKS: dict[str, str] = {
     "faults": "cellrt.benchmarks.faults",
     "soak": "cellrt.benchmarks.soak",
     "forming": "cellrt.benchmarks.forming",
+    "campaign": "cellrt.benchmarks.campaign",
 }
 
 

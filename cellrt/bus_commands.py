@@ -40,6 +40,8 @@ def register(sub) -> None:
     p.add_argument("--flush-period", type=float, default=0.5, metavar="S", help="close a chunk at least this often")
     p.add_argument("--twin", metavar="FILE", help="attach this twin file to the log (when the job's metadata names its hash)")
     p.add_argument("--job-id", default="", metavar="ID", help="only this job's metadata becomes the log's job record")
+    p.add_argument("--split-jobs", metavar="DIR",
+                   help="a new log per job in DIR, named after its job id (a campaign); --out holds what precedes the first job")
     p.set_defaults(handler="cellrt.bus_commands:record_main")
 
 
@@ -68,7 +70,8 @@ def record_main(args: argparse.Namespace) -> int:
     bus = Bus(bus_config(args, node="recorder"), args.cell_id, "recorder")
     with terminate_on_signals() as stop:
         try:
-            rec = Recorder(bus, out, flush_period_s=args.flush_period, twin=args.twin, job_id=args.job_id)
+            rec = Recorder(bus, out, flush_period_s=args.flush_period, twin=args.twin, job_id=args.job_id,
+                           split_dir=args.split_jobs)
         except FileExistsError:
             raise BadInput(f"--out {out}", "a file of that name exists: a log is never written over") from None
         except OSError as e:

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellrt.authority import CellCredentials
+from cellrt.authority import CellCredentials, Role
 from cellrt.bus import BusConfig
 from cellrt.launch import free_endpoint
 
@@ -44,15 +44,17 @@ class CellBus:
         return cls(cell_id, endpoint, CellCredentials(d, cell_id, endpoint, nodes), owned=False)
 
     @classmethod
-    def open(cls, cell_id: str, endpoint: str | None = None, bus_config: str | Path | None = None) -> CellBus:
-        """The default bus (fresh credentials; `endpoint` or a free loopback port) or the cell file's."""
+    def open(cls, cell_id: str, endpoint: str | None = None, bus_config: str | Path | None = None,
+             roles: dict[str, Role] | None = None) -> CellBus:
+        """The default bus (fresh credentials; `endpoint` or a free loopback port; `roles`, default
+        cellrt.authority.ROLES) or the cell file's."""
         if bus_config is not None:
             path = Path(bus_config)
             router = BusConfig.from_file(path, role="router")  # checked now: bad input before anything starts
             BusConfig.from_file(path).to_zenoh("runtime")
             return cls(cell_id, router.listen[0], cell_file=path)
         ep = endpoint or free_endpoint()
-        return cls(cell_id, ep, credentials=CellCredentials.create(cell_id, ep))
+        return cls(cell_id, ep, credentials=CellCredentials.create(cell_id, ep, roles))
 
     def _file(self, node: str) -> Path:
         if self.cell_file is not None:

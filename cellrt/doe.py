@@ -36,6 +36,8 @@ Plan TOML (`cellrt doe`), read with tomllib
     name = "doe"
     kind = "sequence"          # apply the listed toolpaths in order; no MPC
     max_cycles = 6
+    [campaign]
+    flat_limit_mm = 2.0        # a coupon bent more than this before cycle 1 is refused (cellrt/sequence.py)
     [doe]
     seed = 0
     parts = 80
@@ -229,6 +231,11 @@ def to_toml(d: Design) -> str:
         "[envelope]",
         f"z_min_mm = {math.floor(float(np.min(d.toolpaths_mm))) - 5.0}",
         f"z_max_mm = {math.ceil(float(np.max(d.toolpaths_mm))) + 5.0}",
+        "",
+        "# Run through the runtime part after part (`cellrt dry-run`, `cellrt run`): a coupon whose initial",
+        "# capture is bent more than this anywhere is refused before any motion.",
+        "[campaign]",
+        "flat_limit_mm = 2.0",
         "",
         "[doe]",
         f"seed = {d.seed}",

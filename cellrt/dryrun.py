@@ -46,6 +46,7 @@ class DryRunOptions:
     accept_integrity_problems: bool = False  # resume from a log that fails the audit's checks
     bus_config: str | None = None  # a cell file (TLS, mTLS, ACL); default: a loopback bus with fresh credentials
     confirm_wait_s: float = 0.0  # no terminal: how long to wait for an answer over the bus (cellrt live)
+    twin: str | None = None  # this twin file instead of the plan's (checked the same way)
 
 
 @dataclass
@@ -81,8 +82,12 @@ def prepare(opts: DryRunOptions) -> Prepared:
             opts.adapt = job.adapt
     else:
         plan = planlib.load(opts.plan)
+        if opts.twin:
+            # Absolute, so that it is not read relative to the plan's folder (Plan.twin_path).
+            plan.job.twin = str(Path(opts.twin).resolve())
     if plan.job.kind != "mpc":
-        raise BadInput(f"{plan.path}: job.kind", "dry-run runs closed-loop (mpc) jobs; a sequence plan is for `cellrt doe --simulate`")
+        raise BadInput(f"{plan.path}: job.kind", "a sequence plan runs as a campaign (`cellrt dry-run PLAN`, "
+                       "`cellrt resume FOLDER`), not as one job")
     twin_path = plan.twin_path
     twin = twinfile.load(twin_path)
     check_twin_fits(plan, twin, str(twin_path))

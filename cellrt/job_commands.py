@@ -21,10 +21,17 @@ def register(sub) -> None:
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.add_argument("--twin", metavar="FILE", help="use this twin file instead of the plan's (checked the same way)")
+    add_campaign_args(p)
+    p.add_argument("--operator-coupons", action="store_true",
+                   help="campaign: ask the operator for each coupon, as on the cell (the fake world keeps its strip)")
     p.set_defaults(handler="cellrt.job_commands:dry_run_main")
 
-    p = sub.add_parser("resume", help="continue an interrupted job from its log (re-syncs before any motion)")
-    p.add_argument("log", metavar="LOG", help="the interrupted job's MCAP log (.mcap or .mcap.part)")
+    p = sub.add_parser("resume", help="continue an interrupted job from its log, or a campaign from its folder (re-syncs before any motion)")
+    p.add_argument("log", metavar="LOG", help="the interrupted job's MCAP log (.mcap or .mcap.part), or a campaign folder")
+    p.add_argument("--fresh-coupon", action="store_true",
+                   help="campaign: the interrupted part starts again on a fresh coupon (default: it continues after a re-sync)")
+    p.add_argument("--cell", metavar="FILE", help="campaign on the cell: the cell file")
     p.add_argument("--log", dest="new_log", metavar="FILE", help="the new log (default <job>-resumed-<time>.mcap)")
     p.add_argument("--speed", type=float, default=0.0, help="motion speed vs real time (0 = as fast as possible)")
     p.add_argument("--accept-mismatch", action="store_true", help="continue even if the re-sync finds the strip elsewhere")
@@ -48,11 +55,11 @@ def register(sub) -> None:
     up.set_defaults(handler="cellrt.job_commands:fake_cell_main")
 
     p = sub.add_parser(
-        "ctl", help="operator commands to a running job: pause, resume, abort",
+        "ctl", help="operator commands to a running job: pause, resume, abort, confirm (a coupon is loaded)",
         description="Without --bus, finds the jobs this user runs on this host (each launcher records its bus "
         "in a per-user runtime file); with several, asks which (without a terminal: lists them, exit 2).",
     )
-    p.add_argument("action", choices=["pause", "resume", "abort"])
+    p.add_argument("action", choices=["pause", "resume", "abort", "confirm"])
     p.add_argument("--job", default="", help="only this job id (default: whichever job runs on the cell)")
     p.add_argument("--reason", default="", help="recorded with the request")
     add_bus_args(p)
@@ -88,10 +95,45 @@ def _check_wait(seconds: float) -> float:
     return seconds
 
 
+def add_campaign_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", metavar="FOLDER", help="campaign (a sequence plan): its folder (default logs/<campaign id>/)")
+    p.add_argument("--parts", type=int, metavar="N", help="campaign: run only the plan's first N parts")
+    p.add_argument("--campaign-id", metavar="ID", help="campaign: its id (default <plan name>-<time>-<random>)")
+
+
+def campaign_options(args: argparse.Namespace, plan_path: str):
+    """The campaign a sequence plan asks for; None for a closed-loop plan (one job)."""
+    from cellrt import plan as planlib
+    from cellrt.errors import BadInput
+
+    plan = planlib.load(plan_path)
+    campaign_only = [f for f in ("out", "parts", "campaign_id") if getattr(args, f, None) is not None]
+    if plan.job.kind != "sequence":
+        if campaign_only or getattr(args, "operator_coupons", False):
+            flag = "--" + (campaign_only[0].replace("_", "-") if campaign_only else "operator-coupons")
+            raise BadInput(flag, f"only for a campaign (a sequence plan); {plan_path} is a closed-loop job")
+        return None
+    from cellrt.campaign_run import CampaignOptions
+
+    if getattr(args, "log", None):
+        raise BadInput("--log", "a campaign writes a folder of logs, one per part: use --out FOLDER")
+    if getattr(args, "twin", None) or getattr(args, "no_adapt", False):
+        raise BadInput("--twin" if args.twin else "--no-adapt", "a campaign runs open loop: it uses no twin")
+    return CampaignOptions(plan=plan_path, folder=args.out, campaign_id=args.campaign_id, parts=args.parts,
+                           seed=getattr(args, "seed", None), speed=getattr(args, "speed", 0.0), endpoint=args.bus,
+                           bus_config=getattr(args, "bus_config", None), quiet=args.quiet, devices=getattr(args, "devices", "fake"),
+                           operator_coupons=getattr(args, "operator_coupons", False), loaded_plan=plan)
+
+
 def dry_run_main(args: argparse.Namespace) -> int:
     from cellrt.dryrun import DryRunOptions, dry_run
 
     check_speed(args.speed)
+    opts = campaign_options(args, args.plan)
+    if opts is not None:
+        from cellrt.campaign_run import main
+
+        return main(opts)
     return dry_run(
         DryRunOptions(
             plan=args.plan,
@@ -103,14 +145,30 @@ def dry_run_main(args: argparse.Namespace) -> int:
             quiet=args.quiet,
             devices=args.devices,
             bus_config=args.bus_config,
+            twin=args.twin,
         )
     )
 
 
 def resume_main(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from cellrt.dryrun import DryRunOptions, dry_run
+    from cellrt.errors import BadInput
 
     check_speed(args.speed)
+    if Path(args.log).is_dir():
+        from cellrt.campaign_run import CampaignOptions, main
+
+        if args.new_log:
+            raise BadInput("--log", "a campaign continues in its own folder")
+        return main(CampaignOptions(resume=args.log, speed=args.speed, endpoint=args.bus, bus_config=args.bus_config,
+                                    quiet=args.quiet,
+                                    fresh_coupon=args.fresh_coupon, accept_mismatch=args.accept_mismatch,
+                                    cell=args.cell))
+    if args.fresh_coupon or args.cell:
+        raise BadInput("--fresh-coupon" if args.fresh_coupon else "--cell", "only for a campaign folder")
+
     return dry_run(
         DryRunOptions(
             plan="", log=args.new_log, speed=args.speed, endpoint=args.bus, quiet=args.quiet, bus_config=args.bus_config,

@@ -263,7 +263,8 @@ class RecorderStats(Message, kw_only=True):
 
 
 class Operator(Message, kw_only=True):
-    """An operator's request to a running job (pause, resume, abort), or an answer (confirm).
+    """An operator's request to a running job (pause, resume, abort), or an answer (confirm: also a
+    campaign's coupon is loaded).
 
     `who` is the requesting person (user@host as the sender knows it) and `via` the tool that sent
     it (ctl, foxglove); both are for the record only and decide nothing."""

@@ -105,6 +105,13 @@ class MotionSection(_S, kw_only=True):
     resync_limit_mm: PosMm = 3.0  # a resumed job continues only if the strip is where the log says
 
 
+class CampaignSection(_S, kw_only=True):
+    """A sequence plan run part after part (cellrt/campaign.py)."""
+
+    # A coupon whose initial capture is bent more than this anywhere (max |x|) is refused before any motion.
+    flat_limit_mm: PosMm = 2.0
+
+
 class SequencePart(_S, kw_only=True):
     part: Annotated[int, Meta(ge=0)]
     base: list[int] = []
@@ -121,6 +128,7 @@ class Plan(_S, kw_only=True):
     timeouts: dict[str, Any] = {}
     fake: dict[str, Any] = {}
     doe: dict[str, Any] = {}
+    campaign: CampaignSection = msgspec.field(default_factory=CampaignSection)
     sequence: list[SequencePart] = []
 
     # Filled by load(): where the plan came from and its exact text (stored in the log).

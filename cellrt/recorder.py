@@ -30,6 +30,11 @@
   I/O error, memory) the token is withdrawn and a Fault says why. After each of the
   runtime's state transitions the file is flushed and RecorderStats says how far
   the log goes (`written_through_ns`): the runtime checks that before every motion.
+- With `split_dir` (a campaign: many jobs, one recorder) each job gets its own
+  log: a JobMetadata for a new job id closes the current file and opens
+  `<split_dir>/<job id>.mcap` (a job id that is no plain name is refused, and
+  a name already taken gets `.r1`, `.r2`, ...: a resumed job keeps its id).
+  The path comes from the recorder's own folder; the bus only names the job.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ import json
 import logging
 import os
 import queue
+import re
 import threading
 import time
 import uuid
@@ -65,8 +71,21 @@ _FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpda
                              "OperatorEvent"})
 
 
+# A job id that may name a file: no separators, no leading dot (cellrt.plan's Name, longer).
+JOB_LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
 def part_path(path: Path) -> Path:
     return path.with_name(path.name + PART_SUFFIX)
+
+
+def fresh_log_path(folder: Path, stem: str) -> Path:
+    """`stem.mcap` in folder, or `stem.r1.mcap`, `stem.r2.mcap`, ... if that log (or its .part) exists."""
+    for n in range(10_000):
+        p = folder / (f"{stem}.mcap" if n == 0 else f"{stem}.r{n}.mcap")
+        if not p.exists() and not part_path(p).exists():
+            return p
+    raise OSError(f"no free log name for {stem} in {folder}")
 
 
 class McapSink:
@@ -208,6 +227,7 @@ class Recorder:
         stats_period_s: float = 1.0,
         twin: str | Path | None = None,
         job_id: str = "",
+        split_dir: str | Path | None = None,
     ) -> None:
         self.bus = bus
         self.job_id = job_id
@@ -215,7 +235,13 @@ class Recorder:
         # Read now, before the bus is joined: nothing that arrives later can choose what is attached.
         self._twin = _read_twin(Path(twin)) if twin else None
         self.sink = McapSink(path, chunk_size=chunk_size, flush_period_s=flush_period_s)
+        self.sink_chunk_size = chunk_size
         self.counts = RecorderCounts()
+        self.split_dir = Path(split_dir) if split_dir is not None else None
+        self._job_id = ""  # the job the current file belongs to (split mode)
+        self._sink_start = RecorderCounts()  # the counts when the current file was opened
+        self._taken = 0  # samples the writer has taken off the queue, all files together
+        self.logs: list[Path] = []  # files closed so far (split mode)
         self._queue: queue.Queue[Received | None] = queue.Queue(maxsize=queue_max)
         self._stats_period_s = stats_period_s
         self._thread = threading.Thread(target=self._drain, name="recorder-writer", daemon=True)
@@ -229,11 +255,52 @@ class Recorder:
         self._written_through_ns = 0
         self._runtime_transition = topics.RUNTIME_TRANSITION.key(bus.cell_id)
 
-    def start(self) -> Recorder:
+    def _opened(self) -> None:
         self.sink.add_metadata(
             "recorder", {"software_version": __version__, "cell_id": self.bus.cell_id, "started_ns": str(time.time_ns())}
         )
         self.sink.maybe_flush(force=True)  # a log directory that cannot take even this is found before the token
+
+    def _closing(self, oversize: int = 0, upto: RecorderCounts | None = None) -> Path:
+        """The counts of the current file into it, then close it. `upto`: the counts where the next
+        file begins (split mode); the last file takes everything received since it opened, also what
+        the writer never took off the queue (then received > written + dropped says so)."""
+        s0 = self._sink_start
+        c = upto or RecorderCounts(self.counts.received, self.counts.written, self.counts.dropped)
+        received, written, dropped = c.received - s0.received, c.written - s0.written, c.dropped - s0.dropped
+        self.sink.add_metadata(
+            "recorder_end", {"received": str(received), "written": str(written), "dropped": str(dropped),
+                             "oversize": str(oversize)}
+        )
+        if dropped:
+            log.error("recorder dropped %d of %d samples", dropped, received)
+        return self.sink.close()
+
+    def _rotate(self, r: Received) -> None:
+        """Split mode: a new job's metadata closes the current file and opens the job's own."""
+        job = _decoded(r, m.JobMetadata)
+        if job is None or job.job_id == self._job_id:
+            return
+        if not JOB_LOG_NAME.match(job.job_id) or ".." in job.job_id:
+            log.error("job id %r cannot name a log file: its records stay in %s", job.job_id, self.sink.part)
+            return
+        assert self.split_dir is not None
+        path = fresh_log_path(self.split_dir, job.job_id)
+        # Where this job's file begins: every sample the writer took before this one, and every drop
+        # so far, belong to the files before (samples still queued behind this one are the new job's).
+        boundary = RecorderCounts(self._taken + self.counts.dropped, self.counts.written, self.counts.dropped)
+        self.logs.append(self._closing(upto=boundary))
+        self._sink_start = boundary
+        self.sink = McapSink(path, chunk_size=self.sink_chunk_size, flush_period_s=self.sink.flush_period_s)
+        self._job_id = job.job_id
+        self._job_seen = False  # each part's log gets its own job record
+        self._fox_mapper = None
+        self._opened()
+        self._warm_up()
+        log.info("job %s: recording into %s", job.job_id, self.sink.part)
+
+    def start(self) -> Recorder:
+        self._opened()
         self._warm_up()
         self._thread.start()
         self.bus.subscribe_raw(topics.cell_root(self.bus.cell_id), self._on_sample)
@@ -300,6 +367,8 @@ class Recorder:
                     "resumed_from": job.resumed_from,
                     "plan_toml": job.plan_toml,
                     "cell_file": job.cell_file,
+                    # A campaign part's campaign id, part and coupon travel here (cellrt/campaign.py).
+                    "options": json.dumps(job.options, sort_keys=True),
                 },
             )
             if job.plan_toml:
@@ -332,6 +401,9 @@ class Recorder:
                 if r:
                     with self._bytes_lock:
                         self._queued_bytes -= len(r.payload)
+                    if self.split_dir is not None and r.type_name == "JobMetadata":
+                        self._rotate(r)
+                    self._taken += 1
                     self.sink.write(r.key, r.type_name or self._type_of(r.key), r.payload, r.recv_ns, _stamp(r))
                     self.counts.written += 1
                     if r.type_name in ("JobMetadata", "CycleRecord"):
@@ -430,19 +502,12 @@ class Recorder:
         self.bus.close()  # no more samples arrive after this
         self._queue.put(None)
         self._thread.join(timeout=timeout_s)
-        c = self.counts
-        if c.dropped:
-            log.error("recorder dropped %d of %d samples", c.dropped, c.received)
         if self._error is not None:
             # The writer failed: finishing the file would fail the same way. Keep what is on disk (a cut-off
             # `.part`, readable up to its last chunk) and say so; no traceback in close.
             self.sink.abandon()
             return self.sink.part
-        self.sink.add_metadata(
-            "recorder_end", {"received": str(c.received), "written": str(c.written), "dropped": str(c.dropped),
-                             "oversize": str(oversize)}
-        )
-        return self.sink.close()
+        return self._closing(oversize)
 
 
 def _read_twin(path: Path) -> tuple[bytes, str] | None:

@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from cellrt.errors import BadInput, CellrtError
+from cellrt.cell_preflight import check_cell as _check_cell
+from cellrt.cell_preflight import wait_for_drivers as _wait_for_drivers
 
 
 def register(sub) -> None:
@@ -30,62 +31,36 @@ def register(sub) -> None:
                    "with fresh credentials)")
     p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.add_argument("--twin", metavar="FILE", help="use this twin file instead of the plan's (checked the same way)")
+    from cellrt.job_commands import add_campaign_args
+
+    add_campaign_args(p)
     p.set_defaults(handler="cellrt.run_commands:run_main")
 
 
 def run_main(args: argparse.Namespace) -> int:
+    from cellrt.job_commands import campaign_options
+
+    opts = campaign_options(args, args.plan)
+    if opts is not None:  # a sequence plan: the campaign on the cell, the operator loads each coupon
+        from cellrt.campaign_run import main
+
+        opts.cell, opts.devices = args.cell, "cell"
+        return main(opts)
     return run(args.plan, args.cell, log=args.log, adapt=False if args.no_adapt else None, endpoint=args.bus,
-               quiet=args.quiet, bus_config=args.bus_config)
-
-
-def _check_cell(plan, cell) -> None:  # noqa: ANN001 - cellrt.plan.Plan, drivers.cellfile.CellFile
-    if plan.job.cell_id != cell.cell.id:
-        raise BadInput(f"{cell.path}: cell.id", f"is {cell.cell.id!r}, the plan {plan.path} runs on {plan.job.cell_id!r}")
-    e, a = plan.envelope, cell.arm
-    if e.z_min_mm < a.z_min_mm or e.z_max_mm > a.z_max_mm:
-        raise BadInput(f"{plan.path}: envelope", f"[{e.z_min_mm}, {e.z_max_mm}] mm is wider than the arm's limits "
-                       f"[{a.z_min_mm}, {a.z_max_mm}] mm in {cell.path}: the arm would refuse what the planner makes")
-
-
-def _wait_for_drivers(group, cell_bus, cell_id: str, timeout_s: float) -> None:  # noqa: ANN001
-    """Every driver alive on the bus, or the first one that exited, with its own reason."""
-    from cellrt import topics
-    from cellrt.bus import Bus
-
-    with Bus(cell_bus.config("launcher"), cell_id, "launcher") as bus:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            for child in group.dead():
-                if child.name in (*topics.DRIVERS, "recorder"):
-                    raise CellrtError(f"preflight: {child.name}: {_reason(group, child)}")
-            # The recorder too: the job's metadata, its first message, must not go past a recorder still starting.
-            missing = {*topics.DRIVERS, topics.RECORDER} - bus.alive_nodes(timeout_s=0.3)
-            if not missing:
-                return
-            if time.monotonic() > deadline:
-                raise CellrtError(f"preflight: {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s")
-            time.sleep(0.1)
-
-
-def _reason(group, child) -> str:  # noqa: ANN001
-    """The driver's own error line (drivers/run.py writes one), else the tail of its output."""
-    text = child.log_path.read_text(errors="replace") if child.log_path and child.log_path.exists() else ""
-    for line in reversed(text.strip().splitlines()):
-        if ": error: " in line:
-            return line.split(": error: ", 1)[1]
-    return group.tail(child, 3) or f"exited with {child.proc.returncode}"
+               quiet=args.quiet, bus_config=args.bus_config, twin=args.twin)
 
 
 def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
-        quiet: bool = False, bus_config: str | None = None) -> int:
+        quiet: bool = False, bus_config: str | None = None, twin: str | None = None) -> int:
     from cellrt import lifeline
 
     with lifeline.interrupt_on_signals():  # SIGTERM/SIGHUP from a service manager: as Ctrl-C
-        return _run(plan_path, cell_path, log, adapt, endpoint, quiet, bus_config)
+        return _run(plan_path, cell_path, log, adapt, endpoint, quiet, bus_config, twin)
 
 
 def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
-         quiet: bool, bus_config: str | None = None) -> int:
+         quiet: bool, bus_config: str | None = None, twin: str | None = None) -> int:
     from cellrt import jobfile, logtarget, topics, verdict
     from cellrt.cellbus import CellBus
     from cellrt.dryrun import (
@@ -105,7 +80,7 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     from drivers import cellfile
 
     t_start = time.monotonic()
-    prep = prepare(DryRunOptions(plan=plan_path))
+    prep = prepare(DryRunOptions(plan=plan_path, twin=twin))
     cell = cellfile.load(cell_path)
     _check_cell(prep.plan, cell)
     plan = prep.plan

@@ -124,7 +124,7 @@ class Runtime(CycleModel):
         self.arm = ArmClient(self.cmd)
         self.vicon = ViconClient(self.cmd)
         self.gripper = GripperClient(self.cmd)
-        self.ctl = FormingController(plan, twin, self.adapt)
+        self.ctl = self._controller(twin)
         # Only a closed-loop job aims at a target; an open-loop sequence has nothing to be within.
         self.result = JobResult(self.job_id, "running",
                                 tolerance_mm=plan.job.tolerance_mm if plan.job.kind == "mpc" else None)
@@ -150,6 +150,14 @@ class Runtime(CycleModel):
         self._transition_ns = [0, 0]  # stamps of the transitions into the previous and the current state
         if resume is not None:
             self._restore(resume)
+
+    def _controller(self, twin: Twin) -> Any:
+        """What decides each cycle: the twin and the MPC (an open-loop campaign part: cellrt/sequence.py)."""
+        return FormingController(self.plan, twin, self.adapt)
+
+    def _before_start(self) -> None:
+        """After the job's metadata, before the machine leaves idle (no state timer runs): a campaign
+        part gets its coupon here (cellrt/sequence.py)."""
 
     @property
     def cycle(self) -> int:
@@ -370,7 +378,7 @@ class Runtime(CycleModel):
                 plan_path=str(Path(self.plan.path).resolve()) if self.plan.path else "",
                 cell_file=self.cell_file,
                 twin_hash=self.twin_hash,
-                twin_path=str(self.plan.twin_path.resolve()),
+                twin_path=str(self.plan.twin_path.resolve()) if self.plan.job.twin else "",
                 adapt=self.adapt,
                 # Whether this host kept its CPUs awake for the bus (cellrt/cpu_latency.py): a
                 # slow command round trip in the log is explained by it.
@@ -378,6 +386,8 @@ class Runtime(CycleModel):
                 resumed_from=str(self.resume_point.log) if self.resume_point is not None else "",
             ),
         )
+        self._before_start()
+        self._check()
         self.fire(Trigger.START)
         self._preflight()
         self.progress(f"job {self.job_id}: preflight ok")

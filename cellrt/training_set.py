@@ -9,7 +9,8 @@ every part is truncated to the common (smallest) count, and what was cut is said
 like any `cellrt train` input, refuses parts of different lengths.
 
 `load(paths)` is the training data loader of the CLI: the twin's own `.npz` files
-(cellrt.twin.dataset) and job logs, dispatched on the suffix. The twin package knows nothing
+(cellrt.twin.dataset) and job logs, dispatched on the suffix, and campaign folders
+(cellrt/campaign.py: each finished part from its own logs, resumed parts joined). The twin package knows nothing
 of logs; the dependency runs from the logs to the twin.
 """
 
@@ -35,29 +36,39 @@ class Part:
 
 def part_from_log(path: str | Path) -> Part:
     """One job's whole cycles; BadInput when the log has no complete forming cycle."""
+    return part_from_logs([path])
+
+
+def part_from_logs(paths: Sequence[str | Path], name: str | None = None) -> Part:
+    """One job's whole cycles from its logs in order (a resumed job continues in a new log: the
+    resumed log's records of a cycle replace the interrupted one's)."""
     from cellrt.audit import read_log
 
-    log = read_log(path)
-    where = str(log.path)
-    if 0 not in log.cycles:
+    logs = [read_log(p) for p in paths]
+    log = logs[-1]
+    where = " + ".join(str(lg.path) for lg in logs)
+    cycles: dict = {}
+    for lg in logs:
+        cycles.update(lg.cycles)
+    if 0 not in cycles:
         raise BadInput(where, "no initial measurement (cycle 0) in the log: not a training part")
-    X = [list(log.cycles[0].measured_mm)]
+    X = [list(cycles[0].measured_mm)]
     U: list[list[float]] = []
     k = 1
-    while k in log.cycles:
-        rec = log.cycles[k]
+    while k in cycles:
+        rec = cycles[k]
         if rec.toolpath_mm is None:
             raise BadInput(where, f"cycle {k}'s record holds no toolpath")
         X.append(list(rec.measured_mm))
         U.append(list(rec.toolpath_mm))
         k += 1
-    later = [c for c in log.cycles if c > k]
+    later = [c for c in cycles if c > k]
     if later:
         raise BadInput(where, f"cycle {k} is missing but cycles {later} are in the log")
     if not U:
         raise BadInput(where, "no completed forming cycle in the log")
     job = log.job.job_id if log.job else "?"
-    return Part(f"{log.path.name}#{job}", X, U)
+    return Part(name or f"{log.path.name}#{job}", X, U)
 
 
 def dataset_from_logs(
@@ -66,7 +77,16 @@ def dataset_from_logs(
     """The parts of several logs as one Dataset (the policy for unequal cycle counts: module doc)."""
     if not paths:
         raise BadInput("LOG", "no logs given")
-    parts = [part_from_log(p) for p in paths]
+    return dataset_from_parts([part_from_log(p) for p in paths], [str(p) for p in paths], strict, note)
+
+
+def dataset_from_parts(
+    parts: Sequence[Part], paths: Sequence[str] | str, strict: bool = False, note: Callable[[str], None] | None = None
+) -> Dataset:
+    """Parts as one Dataset; `paths` names where each part came from (or one source for all)."""
+    where = paths if isinstance(paths, str) else ", ".join(str(p) for p in paths)
+    if isinstance(paths, str):
+        paths = [f"{paths}: {p.name}" for p in parts]
     n = min(len(p.U) for p in parts)
     longer = [(str(path), len(p.U)) for path, p in zip(paths, parts, strict=True) if len(p.U) > n]
     if longer:
@@ -79,7 +99,7 @@ def dataset_from_logs(
                  + ", ".join(f"{p} ({c} -> {n})" for p, c in longer))
     X = np.array([p.X[: n + 1] for p in parts], dtype=float)
     U = np.array([p.U[:n] for p in parts], dtype=float)
-    validate(X, U, ", ".join(str(p) for p in paths))
+    validate(X, U, where)
     return Dataset(X, U, content_hash(X, U), tuple(p.name for p in parts))
 
 
@@ -117,6 +137,11 @@ def write_csv(path: str | Path, data: Dataset) -> None:
 LOADERS: dict[str, Callable[[Path], Dataset]] = {".npz": load_npz, ".mcap": load_mcap}
 
 
-def load(paths: Sequence[str | Path]) -> Dataset:
-    """Training data from `.npz` files and job logs, concatenated (all with the same cycle count)."""
-    return dataset.load(paths, LOADERS)
+def load(paths: Sequence[str | Path], folder: Callable[[Path], Dataset] | None = None) -> Dataset:
+    """Training data from `.npz` files and job logs, concatenated (all with the same cycle count).
+    `folder`: how a directory is read (`cellrt train` passes cellrt.campaign.dataset: a campaign
+    folder's finished parts; that module reads its logs through this one)."""
+    loaders = dict(LOADERS)
+    if folder is not None:
+        loaders[dataset.FOLDER] = folder
+    return dataset.load(paths, loaders)

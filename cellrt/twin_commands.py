@@ -71,7 +71,9 @@ def train_main(args) -> int:
         raise BadInput(
             str(out), "is a directory; --out names the twin file to write (e.g. plans/twins/default.twin.npz)"
         )
-    data = training_set.load(args.data)
+    from cellrt import campaign
+
+    data = training_set.load(args.data, folder=campaign.dataset)
     try:
         train.check_sizes(data, cfg)
     except BadInput as e:  # it says "DATA": name the file(s) the parts came from instead

@@ -17,6 +17,7 @@ LAUNCHERS = {
     "cellrt.dryrun": ("fakes.",),  # the dry run's fake cell
     "cellrt.job_commands": ("fakes.",),  # `cellrt fake-cell up`
     "cellrt.run_commands": ("drivers.",),  # `cellrt run` starts the real drivers from the cell file
+    "cellrt.campaign_run": ("fakes.", "drivers."),  # a campaign starts the fake cell or the real drivers
     "cellrt.doe": ("fakes.plant",),  # `cellrt doe --simulate` runs the DOE on the surrogate plant
     "cellrt.doe_commands": ("fakes.plant",),
     "cellrt.battery": ("fakes.plant",),  # the forming battery draws targets the plant can reach

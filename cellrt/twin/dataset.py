@@ -9,7 +9,8 @@
 
 `load(paths, loaders)` dispatches on the file suffix; by default it reads `.npz` files only.
 Job logs are read by cellrt.training_set, which passes its `.mcap` loader: the twin package
-never imports the log code, which depends on it.
+never imports the log code, which depends on it. A directory is read by the loader under the
+key `FOLDER` when the caller passes one (a campaign folder), else refused.
 """
 
 from __future__ import annotations
@@ -115,16 +116,21 @@ def load_npz(path: Path) -> Dataset:
 
 Loader = Callable[[Path], Dataset]
 LOADERS: Mapping[str, Loader] = {".npz": load_npz}
+FOLDER = "/"  # the loaders' key for a directory (no file suffix can be "/")
 
 
 def load_one(path: str | Path, loaders: Mapping[str, Loader] = LOADERS) -> Dataset:
     path = Path(path)
     if not path.exists():
         raise BadInput(str(path), "no such file")
+    if path.is_dir():
+        if FOLDER not in loaders:
+            raise BadInput(str(path), "is a directory, not a data file")
+        return loaders[FOLDER](path)
     suffix = path.suffix.lower()
     loader = loaders.get(suffix)
     if loader is None:
-        known = ", ".join(sorted(loaders))
+        known = ", ".join(sorted(k for k in loaders if k != FOLDER))
         raise BadInput(str(path), f"unsupported data file type {suffix or '(none)'!r}; supported: {known}")
     return loader(path)
 

@@ -345,3 +345,45 @@ def test_the_recorder_gives_each_job_its_own_log_and_takes_no_path_from_the_bus(
     # The refused job id's records stay in the log that was open (job-a's), nothing is lost.
     assert ends("job-a.mcap") == [0, 1] and ends("job-b.mcap") == [2] and ends("job-a.r1.mcap") == [3]
     assert ends("setup.mcap") == []
+
+
+@pytest.mark.timeout(120)
+def test_the_arms_wider_limits_do_not_widen_a_jobs_envelope(tmp_path):
+    """The cell file's arm admits the DOE's upward paths (+29 mm); a forming job's envelope is far
+    tighter, and a planned toolpath above it, though the arm could reach it, never runs: the job
+    faults in `plan`, before any pass."""
+    import dataclasses
+
+    from cellrt import topics
+    from cellrt.dryrun import DryRunOptions, prepare
+    from cellrt.runtime import Runtime
+    from cellrt.twin import chebyshev
+    from drivers import cellfile
+    from fakes.inprocess import InProcessCell
+
+    arm = cellfile.load(ROOT / "plans" / "cell.toml").arm
+    doe_top = max(max(z) for part in load_plan(DOE).sequence for z in part.toolpaths_mm)
+    prep = prepare(DryRunOptions(plan=str(ROOT / "plans" / "moderate-deformation.toml")))
+    env = prep.plan.envelope
+    assert env.z_max_mm < doe_top <= arm.z_max_mm
+    # An upward path, inside the arm's limits, outside the job's envelope; a parabola from z = 0,
+    # which the Chebyshev basis represents exactly.
+    y = np.linspace(0.0, 1.0, 20)
+    up = chebyshev.fit(0.5 * (env.z_max_mm + arm.z_max_mm) * (2 * y - y * y))
+    assert env.z_max_mm < chebyshev.evaluate(up).max() < arm.z_max_mm
+
+    with InProcessCell(prep.plan.job.cell_id, prep.plant, prep.seed, (arm.z_min_mm, arm.z_max_mm),
+                       tmp_path / "job.mcap") as cell:
+        rt = Runtime(prep.plan, prep.twin, cell.bus(topics.RUNTIME), twin_hash=prep.twin_hash)
+        solve = rt.ctl.mpc.solve
+
+        def upward(*a, **kw):
+            res = solve(*a, **kw)
+            coeffs = np.array(res.coeffs_mm, dtype=float)
+            coeffs[0] = up
+            return dataclasses.replace(res, coeffs_mm=coeffs)
+
+        rt.ctl.mpc.solve = upward
+        result = rt.run()
+    assert result.outcome == "faulted" and "leaves the envelope" in result.fault, result.fault
+    assert not [h for h in cell.nodes[topics.ARM].stats.history if h[0] == "run_toolpath"]

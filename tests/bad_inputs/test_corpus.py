@@ -543,7 +543,8 @@ DATA_CASES = {
     "not-an-npz": (_raw_bytes(b"X,U\n1,2\n"), "unreadable npz"),
     "pickled-names": (_pickled_names, "Object arrays cannot be loaded"),
     "pickled-x": (_pickled_x, "Object arrays cannot be loaded"),
-    "directory": (_directory, "not an npz file"),
+    # `cellrt train` reads a directory as a campaign folder: one without a manifest is refused as that.
+    "directory": (_directory, "not a campaign folder (no manifest.json)"),
 }
 
 

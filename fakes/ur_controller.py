@@ -3,27 +3,18 @@
     python -m fakes.ur_controller --host 127.0.0.7 [--bus EP --cell-id ID] [--frame JSON] [--pins R,F,R,F]
 
 What it speaks (docs/libraries.md: ur-rtde 1.6.5, and ur_rtde's sources):
-- RTDE on 30004: uint16 size + uint8 command, big-endian payload. Protocol version (V),
-  controller version (v, we report a current 5.23 by default, so ur_rtde asks the dashboard for
-  remote control and the serial number as it does on a real arm; --version picks another), output
-  and input recipe setup (O, I: generic, from a table of variable types), start/pause (S, P),
-  data packages (U) both ways. Outputs stream at the controller's 500 Hz (or the recipe's
-  divisor of it) to every started connection; inputs write the controller's registers and
-  the standard digital outputs (RTDEIOInterface needs no program for that).
-- The script port 30003: a `def ...: ... end` upload starts "the program", i.e. our emulation
-  of ur_rtde's control script's register handshake: the command id in input_int_register_0,
-  arguments in input double registers 0..17, async flag in input int 1; the answer in
-  output_int_register_0 (1 ready, 2 done). Realtime commands (servoL/J, speedL/J) are
+- RTDE on 30004 (the wire format: fakes/rtde_codec.py): controller version (we report a current
+  5.23 by default, so ur_rtde asks the dashboard for remote control and the serial number as it
+  does on a real arm; --version picks another). Outputs stream at the controller's 500 Hz (or the
+  recipe's divisor of it) to every started connection; inputs write the controller's registers
+  and the standard digital outputs (RTDEIOInterface needs no program for that).
+- The control script's register handshake, once a script is uploaded on 30003: the command id in
+  input_int_register_0, arguments in input double registers 0..17, async flag in input int 1; the
+  answer in output_int_register_0 (1 ready, 2 done). Realtime commands (servoL/J, speedL/J) are
   taken every cycle and answered "ready"; other commands run once per id and answer "done"
   when finished (a synchronous moveL when the TCP arrives), cleared by a 0.
-- The dashboard on 29999 (a few text commands; ur_rtde 1.6.5 only asks it on PolyScope >= 10).
-- A control port (default 30010) of ours, one text command per line, for fault injection and
-  statistics: `pstop`, `estop`, `clear`, `drop`, `restore`, `freeze` / `unfreeze` (the whole controller
-  hangs), `freeze_state` / `freeze_state off` (only the state stream stops; commands are still taken),
-  `after_freeze` (JSON: ms from freeze_state to the last servoL and to the first stop command),
-  `remote off` / `remote on` (remote control on the pendant), `stuck force` / `stuck pose` / `stuck off`
-  (that reading stays as it is), `silent`, `force N`, `status` (one JSON line), `servo_periods`
-  (JSON list of ms between servoL packages).
+- The script port, the dashboard on 29999 and our control port (default 30010) for fault
+  injection and statistics: fakes/ur_ports.py.
 - The RTDE watchdog: ur_rtde's setWatchdog (command 35, min frequency in input double 0) arms it;
   from then on input_int_register_0 must be written at least that often (every command and every
   kickWatchdog writes it) or the program stops, as rtde_set_watchdog does on the robot.
@@ -50,7 +41,6 @@ import json
 import logging
 import math
 import queue
-import re
 import socket
 import struct
 import sys
@@ -62,7 +52,24 @@ from typing import Any
 
 import numpy as np
 
-from fakes.wire import accept_loop, close_socket, recv_exact, serve_control_lines, serve_until
+from fakes import ur_ports
+from fakes.rtde_codec import (
+    BIT_EMERGENCY,
+    BIT_NORMAL,
+    BIT_PROTECTIVE,
+    MODE_RUNNING,
+    PAUSED,
+    PERIOD_S,
+    PLAYING,
+    SAFETY_NORMAL,
+    SAFETY_PROTECTIVE,
+    SAFETY_ROBOT_EMERGENCY,
+    STOPPED,
+    Conn,
+    answer,
+    pack,
+)
+from fakes.wire import accept_loop, recv_exact, serve_until
 
 log = logging.getLogger("cellrt.fake.ur")
 
@@ -70,7 +77,6 @@ RTDE_PORT = 30004
 SCRIPT_PORT = 30003
 DASHBOARD_PORT = 29999
 CONTROL_PORT = 30010
-PERIOD_S = 0.002  # 500 Hz, an e-Series controller
 # A current PolyScope 5: ur_rtde asks the dashboard whether remote control is on (5.6 and later) and
 # for the serial number, and chooses its register layout and variables by this version.
 VERSION = (5, 23, 0, 12345)
@@ -78,83 +84,6 @@ VERSION = (5, 23, 0, 12345)
 # home, as a real arm is after the operator jogged it, so the first home is a real motion.
 START_OFFSET_M = (0.05, 0.08, 0.10)
 FORCE_NOISE_N = 0.5  # a real UR's TCP force is estimated from joint currents: never two readings alike
-
-# RTDE commands
-VERSION_CMD, CONTROLLER_VERSION, OUTPUTS, INPUTS, START, PAUSE, DATA, MESSAGE = 86, 118, 79, 73, 83, 80, 85, 77
-
-# runtime_state, robot_mode, safety_mode values and status bits (as the controller defines them)
-STOPPED, PLAYING, PAUSED = 1, 2, 4
-MODE_RUNNING = 7
-SAFETY_NORMAL, SAFETY_PROTECTIVE, SAFETY_ROBOT_EMERGENCY = 1, 3, 7
-BIT_NORMAL, BIT_PROTECTIVE, BIT_EMERGENCY = 0, 2, 7
-
-_TYPES = {
-    "BOOL": ">B", "UINT8": ">B", "UINT32": ">I", "UINT64": ">Q", "INT32": ">i", "DOUBLE": ">d",
-    "VECTOR3D": ">3d", "VECTOR6D": ">6d", "VECTOR6INT32": ">6i", "VECTOR6UINT32": ">6I",
-}
-_OUTPUT_TYPES = {
-    "timestamp": "DOUBLE", "actual_execution_time": "DOUBLE", "robot_mode": "INT32", "safety_mode": "INT32",
-    "joint_mode": "VECTOR6INT32", "actual_digital_input_bits": "UINT64", "actual_digital_output_bits": "UINT64",
-    "runtime_state": "UINT32", "robot_status_bits": "UINT32", "safety_status_bits": "UINT32",
-    "actual_tool_accelerometer": "VECTOR3D", "payload_cog": "VECTOR3D", "elbow_position": "VECTOR3D",
-    "elbow_velocity": "VECTOR3D", "output_bit_registers0_to_31": "UINT32", "output_bit_registers32_to_63": "UINT32",
-    "speed_scaling": "DOUBLE", "target_speed_fraction": "DOUBLE", "actual_momentum": "DOUBLE",
-    "actual_main_voltage": "DOUBLE", "actual_robot_voltage": "DOUBLE", "actual_robot_current": "DOUBLE",
-    "standard_analog_input0": "DOUBLE", "standard_analog_input1": "DOUBLE", "standard_analog_output0": "DOUBLE",
-    "standard_analog_output1": "DOUBLE", "payload": "DOUBLE", "tool_mode": "UINT32",
-}
-_VEC6 = ("target_q", "target_qd", "target_qdd", "target_current", "target_moment", "actual_q", "actual_qd",
-         "actual_qdd", "actual_current", "actual_moment", "joint_control_output", "actual_TCP_pose",
-         "actual_TCP_speed", "actual_TCP_force", "target_TCP_pose", "target_TCP_speed", "joint_temperatures",
-         "actual_joint_voltage", "ft_raw_wrench", "payload_inertia", "actual_current_as_torque")
-_OUTPUT_TYPES.update({k: "VECTOR6D" for k in _VEC6})
-_INPUT_TYPES = {
-    "standard_digital_output_mask": "UINT8", "standard_digital_output": "UINT8",
-    "configurable_digital_output_mask": "UINT8", "configurable_digital_output": "UINT8",
-    "tool_digital_output_mask": "UINT8", "tool_digital_output": "UINT8",
-    "speed_slider_mask": "UINT32", "speed_slider_fraction": "DOUBLE",
-    "standard_analog_output_mask": "UINT8", "standard_analog_output_type": "UINT8",
-    "standard_analog_output_0": "DOUBLE", "standard_analog_output_1": "DOUBLE",
-    "external_force_torque": "VECTOR6D", "input_bit_registers0_to_31": "UINT32",
-    "input_bit_registers32_to_63": "UINT32",
-}
-
-
-def output_type(name: str) -> str:
-    if name in _OUTPUT_TYPES:
-        return _OUTPUT_TYPES[name]
-    if re.fullmatch(r"output_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "INT32"
-    if re.fullmatch(r"output_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "DOUBLE"
-    if re.fullmatch(r"output_bit_register_\d+", name):
-        return "BOOL"
-    return "NOT_FOUND"
-
-
-def input_type(name: str) -> str:
-    if name in _INPUT_TYPES:
-        return _INPUT_TYPES[name]
-    if re.fullmatch(r"input_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "INT32"
-    if re.fullmatch(r"input_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "DOUBLE"
-    if re.fullmatch(r"input_bit_register_\d+", name):
-        return "BOOL"
-    return "NOT_FOUND"
-
-
-_ZERO: dict[str, Any] = {"VECTOR3D": [0.0] * 3, "VECTOR6D": [0.0] * 6, "VECTOR6INT32": [0] * 6, "VECTOR6UINT32": [0] * 6,
-                         "DOUBLE": 0.0}
-
-
-def _fmt(types: list[str]) -> struct.Struct:
-    return struct.Struct(">" + "".join(_TYPES[t][1:] for t in types))
-
-
-def _frame(cmd: int, payload: bytes = b"") -> bytes:
-    return struct.pack(">HB", 3 + len(payload), cmd) + payload
-
 
 # Fake kinematics: joints are a fixed invertible linear map of the pose around home (no arm geometry).
 HOME_Q = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
@@ -180,39 +109,6 @@ class Pins:
     free_out: int = 1
     reference_in: int = 0
     free_in: int = 1
-
-
-class Conn:
-    """One RTDE client connection: its recipes and whether it streams."""
-
-    def __init__(self, sock: socket.socket, peer: Any) -> None:
-        self.sock, self.peer = sock, peer
-        self.outputs: list[tuple[int, list[str], struct.Struct, int]] = []  # id, names, struct, tick divisor
-        self.inputs: dict[int, tuple[list[str], struct.Struct]] = {}
-        self.started = False
-        self.setups = 0  # recipe ids count every setup, found or not, as the controller's do
-        self.setups_in = 0
-        self.lock = threading.Lock()
-        self.alive = True
-
-    def send(self, data: bytes, block: bool = True) -> bool:
-        try:
-            with self.lock:
-                if block:
-                    self.sock.sendall(data)
-                else:
-                    # The tick thread never waits on a client: a client that cannot keep up is dropped.
-                    n = self.sock.send(data, socket.MSG_DONTWAIT)
-                    if n != len(data):
-                        raise OSError("client too slow")
-            return True
-        except OSError:
-            self.close()
-            return False
-
-    def close(self) -> None:
-        self.alive = False
-        close_socket(self.sock)
 
 
 class Controller:
@@ -337,56 +233,12 @@ class Controller:
                     break
                 if self.silent or self.frozen:
                     continue  # a hung controller: reads, never answers
-                self._rtde_message(conn, cmd, body)
+                answer(conn, cmd, body, self.version, self._inputs)
         finally:
             conn.close()
             with self.lock:
                 if conn in self.conns:
                     self.conns.remove(conn)
-
-    def _rtde_message(self, conn: Conn, cmd: int, body: bytes) -> None:
-        if cmd == VERSION_CMD:
-            conn.send(_frame(VERSION_CMD, b"\x01"))
-        elif cmd == CONTROLLER_VERSION:
-            conn.send(_frame(CONTROLLER_VERSION, struct.pack(">IIII", *self.version)))
-        elif cmd == OUTPUTS:
-            (freq,) = struct.unpack(">d", body[:8])
-            names = [n for n in body[8:].decode().split(",") if n]
-            types = [output_type(n) for n in names]
-            conn.setups += 1
-            rid = conn.setups
-            if "NOT_FOUND" not in types:
-                divisor = max(1, round((1.0 / PERIOD_S) / max(freq, 1.0)))
-                conn.outputs.append((rid, names, _fmt(types), divisor))
-            else:
-                log.warning("output recipe asks for unknown variables: %s",
-                            [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"])
-            conn.send(_frame(OUTPUTS, bytes([rid]) + ",".join(types).encode()))
-        elif cmd == INPUTS:
-            names = [n for n in body.decode().split(",") if n]
-            types = [input_type(n) for n in names]
-            conn.setups_in += 1
-            rid = conn.setups_in
-            if "NOT_FOUND" not in types:
-                conn.inputs[rid] = (names, _fmt(types))
-            else:
-                log.warning("input recipe %d asks for unknown variables: %s", rid,
-                            [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"])
-            conn.send(_frame(INPUTS, bytes([rid]) + ",".join(types).encode()))
-        elif cmd == START:
-            conn.started = True
-            conn.send(_frame(START, b"\x01"))
-        elif cmd == PAUSE:
-            conn.started = False
-            conn.send(_frame(PAUSE, b"\x01"))
-        elif cmd == DATA:
-            rid = body[0]
-            recipe = conn.inputs.get(rid)
-            if recipe is None:
-                return
-            names, fmt = recipe
-            values = _unflatten(fmt.unpack(body[1:1 + fmt.size]), [input_type(n) for n in names])
-            self._inputs(dict(zip(names, values, strict=True)))
 
     def _inputs(self, values: dict[str, Any]) -> None:
         with self.lock:
@@ -439,8 +291,7 @@ class Controller:
             for rid, names, fmt, divisor in conn.outputs:
                 if self.ticks % divisor:
                     continue
-                flat = _flatten([values.get(n, _ZERO.get(output_type(n), 0)) for n in names])
-                if not conn.send(_frame(DATA, bytes([rid]) + fmt.pack(*flat)), block=False):
+                if not conn.send(pack(rid, names, fmt, values), block=False):
                     break
 
     # --- the control script's handshake and the arm ------------------------------------------
@@ -480,7 +331,7 @@ class Controller:
                         (time.monotonic() - self.reg0_at) * 1e3)
             self.watchdog_trips += 1
             self.watchdog_s = None
-            self._halt()
+            self.halt()
             self.runtime_state = STOPPED
 
     def _reg(self, kind: str, i: int) -> Any:
@@ -535,10 +386,10 @@ class Controller:
             else:
                 self.pending_done = True
         elif cmd in (15, 16, 33, 34):  # speedStop, servoStop, stopL, stopJ
-            self._count_stop("rtde")
+            self.count_stop("rtde")
             if self.state_frozen_at is not None and self.first_stop_after_freeze is None:
                 self.first_stop_after_freeze = time.time()
-            self._halt()
+            self.halt()
             self.out_int[0] = 2
         elif cmd == 31:  # triggerProtectiveStop
             self.protective_stop()
@@ -550,16 +401,16 @@ class Controller:
             self.out_int[1] = 1 if self.mode == "idle" else 0
             self.out_int[0] = 2
         elif cmd == 255:  # stopScript
-            self._halt()
+            self.halt()
             self.runtime_state = STOPPED
         else:
             self.out_int[0] = 2  # anything else: accepted, nothing to emulate
 
-    def _count_stop(self, how: str) -> None:
+    def count_stop(self, how: str) -> None:
         self.stops += 1
         self.stop_log.append((time.time(), how))
 
-    def _halt(self) -> None:
+    def halt(self) -> None:
         self.mode = "idle"
         self.target = self.pose.copy()
         self.velocity = np.zeros(6)
@@ -655,13 +506,27 @@ class Controller:
                         di = (di | bit) if self.do_bits >> out_pin & 1 else (di & ~bit)
                     self.di_bits = di
 
+    # --- the text ports (fakes/ur_ports.py) ----------------------------------------------------
+
+    def _script_client(self, sock: socket.socket, peer: Any) -> None:
+        ur_ports.serve_script(self, sock, peer)
+
+    def _dashboard_client(self, sock: socket.socket, peer: Any) -> None:
+        ur_ports.serve_dashboard(self, sock, peer)
+
+    def _control_client(self, sock: socket.socket, peer: Any) -> None:
+        ur_ports.serve_control(self, sock, peer)
+
+    def control(self, line: str) -> str:
+        return ur_ports.control_reply(self, line)
+
     # --- faults ---------------------------------------------------------------------------
 
     def protective_stop(self) -> None:
         with self.lock:
             self.safety_mode = SAFETY_PROTECTIVE
             self.runtime_state = PAUSED
-            self._halt()
+            self.halt()
             self.pstop_at = time.time()
         log.warning("protective stop")
 
@@ -669,7 +534,7 @@ class Controller:
         with self.lock:
             self.safety_mode = SAFETY_ROBOT_EMERGENCY
             self.runtime_state = STOPPED
-            self._halt()
+            self.halt()
 
     def clear(self) -> None:
         with self.lock:
@@ -696,202 +561,9 @@ class Controller:
             if port not in self.listeners:
                 self._listen(port, handler)
 
-    # --- script port, dashboard, control port -------------------------------------------------
-
-    def _script_client(self, sock: socket.socket, peer: Any) -> None:
-        buf = ""
-        with sock:
-            sock.settimeout(0.5)
-            while not self.stop.is_set() and not self.dropped:
-                try:
-                    data = sock.recv(65536)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not data:
-                    return
-                buf += data.decode(errors="replace")
-                if buf.lstrip().startswith("def ") or buf.lstrip().startswith("sec "):
-                    if re.search(r"^end\s*$", buf, re.M):
-                        if not self.remote_control:
-                            # As on the robot: in local control, programs sent over the network are ignored.
-                            log.warning("control script ignored: the controller is in local control")
-                            buf = ""
-                            continue
-                        log.info("control script uploaded (%d bytes): program running", len(buf))
-                        with self.lock:
-                            self.watchdog_s = None
-                            self._halt()
-                            self.executing = self.pending_done = False
-                            self.out_int[0] = 1
-                            if self.safety_mode == SAFETY_NORMAL:
-                                self.runtime_state = PLAYING
-                        buf = ""
-                else:
-                    lines, _, buf = buf.rpartition("\n")
-                    for line in lines.splitlines():
-                        if re.match(r"\s*(stopl|stopj|halt)\b", line):
-                            with self.lock:
-                                self._count_stop("script")
-                                self._halt()
-
-    def _dashboard_client(self, sock: socket.socket, peer: Any) -> None:
-        with sock, sock.makefile("rwb", buffering=0) as f:
-            f.write(b"Connected: Universal Robots Dashboard Server\n")
-            for raw in f:
-                line = raw.decode(errors="replace").strip()
-                reply = self._dashboard(line.lower())
-                f.write((reply + "\n").encode())
-                if line.lower() == "quit":
-                    return
-
-    def _dashboard(self, cmd: str) -> str:
-        with self.lock:
-            if cmd == "polyscopeversion":
-                return "URSoftware {}.{}.{}.{} (Jun 02 2025)".format(*self.version)
-            if cmd == "get serial number":
-                return "20205500000"
-            if cmd == "is in remote control":
-                return "true" if self.remote_control else "false"
-            if cmd == "robotmode":
-                return "Robotmode: RUNNING"
-            if cmd == "safetystatus" or cmd == "safetymode":
-                return "Safetystatus: " + {1: "NORMAL", 3: "PROTECTIVE_STOP", 7: "ROBOT_EMERGENCY_STOP"}[self.safety_mode]
-            if cmd == "running":
-                return f"Program running: {'true' if self.runtime_state == PLAYING else 'false'}"
-            if cmd == "programstate":
-                return "PLAYING rtde_control" if self.runtime_state == PLAYING else "STOPPED <unnamed>"
-            if cmd == "stop":
-                self._count_stop("dashboard")
-                self._halt()
-                self.runtime_state = STOPPED
-                return "Stopped"
-            if cmd == "unlock protective stop":
-                self.clear()
-                return "Protective stop releasing"
-            if cmd in ("close safety popup", "close popup"):
-                return "closing safety popup"
-            if cmd == "power on":
-                return "Powering on"
-            if cmd == "brake release":
-                return "Brake releasing"
-            if cmd == "quit":
-                return "Disconnected"
-        return f"could not understand: '{cmd}'"
-
-    def _control_client(self, sock: socket.socket, peer: Any) -> None:
-        serve_control_lines(sock, self.control)
-
-    def control(self, line: str) -> str:
-        word, _, arg = line.partition(" ")
-        if word == "pstop":
-            self.protective_stop()
-        elif word == "estop":
-            self.emergency_stop()
-        elif word == "clear":
-            self.clear()
-        elif word == "drop":
-            self.drop()
-        elif word == "restore":
-            self.restore()
-        elif word == "freeze":
-            self.frozen = True
-        elif word == "unfreeze":
-            self.frozen = False
-        elif word == "freeze_state":  # the state stream stops; commands are still taken
-            with self.lock:
-                if arg == "off":
-                    self.state_frozen_at = None
-                else:
-                    self.state_frozen_at, self.first_stop_after_freeze = time.time(), None
-        elif word == "after_freeze":  # ms from freeze_state to the last servoL and to the first stop command
-            with self.lock:
-                t0 = self.state_frozen_at
-                if t0 is None:
-                    return "error the state stream is not frozen"
-                stop = self.first_stop_after_freeze
-                return json.dumps({"last_servo_ms": (self.last_servo_at - t0) * 1e3,
-                                   "stop_ms": None if stop is None else (stop - t0) * 1e3})
-        elif word == "remote":  # remote control on the teach pendant: `remote off` = local control
-            self.remote_control = arg != "off"
-        elif word == "stuck":  # `stuck force` / `stuck pose`: that reading stays as it is now; `stuck off`
-            with self.lock:
-                if arg == "force":
-                    self.stuck_force = self.force.copy()
-                elif arg == "pose":
-                    self.stuck_pose = self.pose.copy()
-                else:
-                    self.stuck_force = self.stuck_pose = None
-        elif word == "silent":
-            self.silent = arg != "off"
-        elif word == "gripper_stuck":
-            self.gripper_stuck = arg != "off"
-        elif word == "force":
-            with self.lock:
-                self.extra_force = float(arg)
-        elif word == "status":
-            with self.lock:
-                y, z = self.frame.yz(self.pose[:3])
-                return json.dumps({
-                    "pose": self.pose.tolist(), "y_mm": y, "z_mm": z, "mode": self.mode,
-                    "runtime_state": self.runtime_state, "safety_mode": self.safety_mode, "do": self.do_bits,
-                    "di": self.di_bits, "connections": len(self.conns), "ticks": self.ticks,
-                    "overruns": self.overruns, "cycles_formed": self.cycles_formed, "pstop_at": self.pstop_at, "stops": self.stops,
-                    "watchdog_s": self.watchdog_s, "watchdog_trips": self.watchdog_trips,
-                    "remote_control": self.remote_control, "version": ".".join(map(str, self.version)),
-                    "stop_log": list(self.stop_log),
-                })
-        elif word == "commands":  # JSON list of the command register's last values (changes only)
-            return json.dumps(list(self.commands))
-        elif word == "servo_periods":
-            t = list(self.servo_arrivals)
-            self.servo_arrivals.clear()
-            return json.dumps([round((b - a) * 1e3, 4) for a, b in zip(t, t[1:], strict=False)])
-        else:
-            return f"error unknown command {word!r}"
-        return "ok"
 
 
 
-
-def _flatten(values: list[Any]) -> list[Any]:
-    out: list[Any] = []
-    for v in values:
-        if isinstance(v, list | tuple):
-            out.extend(v)
-        else:
-            out.append(v)
-    return out
-
-
-def _unflatten(flat: tuple[Any, ...], types: list[str]) -> list[Any]:
-    out, i = [], 0
-    for t in types:
-        n = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}.get(t, 1)
-        out.append(list(flat[i:i + n]) if n > 1 else flat[i])
-        i += n
-    return out
-
-
-class PlantCoupling:
-    """The world's `form` and `hold`, reached over the bus like fakes/backends.FakeArm does."""
-
-    def __init__(self, bus: Any) -> None:
-        from fakes.world import PlantLink
-
-        self.link = PlantLink(bus, "ur-controller")
-
-    def form(self, z_mm: list[float]) -> None:
-        from cellrt import messages as m
-        from cellrt.twin.chebyshev import y_grid
-
-        tp = m.Toolpath(job_id="fake-ur", cycle=0, y_mm=y_grid().tolist(), z_mm=z_mm)
-        res = self.link.call("form", toolpath=tp)
-        log.info("world formed cycle %s", res.get("cycle"))
-
-    def hold(self, reference: bool, free: bool) -> None:
-        self.link.call("hold", reference=reference, free=free)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -920,7 +592,9 @@ def main(argv: list[str] | None = None) -> int:
         plant = None
         if a.bus or a.bus_config:
             bus = stack.enter_context(Bus(BusConfig.given(a.bus, a.bus_config), a.cell_id, "ur-controller"))
-            plant = PlantCoupling(bus)
+            from fakes.world import ArmCoupling
+
+            plant = ArmCoupling(bus, "ur-controller")
         v = [int(x) for x in (a.version.split(".") + ["0"] * 4)[:4]]
         dx, dy, dz = (float(x) for x in json.loads(a.start_offset))
         ctl = Controller(a.host, frame, pins, plant, a.control_port, a.max_speed, (v[0], v[1], v[2], v[3]), (dx, dy, dz))

@@ -147,3 +147,21 @@ class PlantLink:
         if not rep.ok:
             raise RuntimeError(f"plant {action}: {rep.reason}")
         return rep.result
+
+
+class ArmCoupling:
+    """The world's `form` and `hold` for a protocol-level fake (the fake UR controller): a pass the
+    TCP followed (z at the 20 grid points) forms the strip, the gripper's outputs hold it."""
+
+    def __init__(self, bus: Bus, owner: str) -> None:
+        self.link = PlantLink(bus, owner)
+
+    def form(self, z_mm: list[float]) -> None:
+        from cellrt.twin.chebyshev import y_grid
+
+        tp = m.Toolpath(job_id="fake-ur", cycle=0, y_mm=y_grid().tolist(), z_mm=z_mm)
+        res = self.link.call("form", toolpath=tp)
+        log.info("world formed cycle %s", res.get("cycle"))
+
+    def hold(self, reference: bool, free: bool) -> None:
+        self.link.call("hold", reference=reference, free=free)

@@ -372,7 +372,7 @@ def decode(data: bytes | memoryview, cls: type[Message], where: str = "") -> Mes
         raise BadInput(where or cls.__name__, f"invalid {cls.__name__}: {e}") from None
     except msgspec.DecodeError as e:
         raise BadInput(where or cls.__name__, f"not a JSON {cls.__name__}: {e}") from None
-    except RecursionError:  # deeply nested JSON in a free-form field (Reply.result): was uncaught
+    except RecursionError:  # deeply nested JSON in a free-form field (Reply.result) exhausts the decoder's stack
         raise BadInput(where or cls.__name__, f"not a JSON {cls.__name__}: nested too deeply") from None
 
 

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from cellrt.audit import JobLog, read_log
 from cellrt.errors import BadInput
+from cellrt.joblog import JobLog, read_log
 from cellrt.twin.twinfile import TWIN_ATTACHMENT
 
 # --- inputs -------------------------------------------------------------------------------

@@ -17,8 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cellrt.audit import JobLog, format_text, operator_text, verdict
+from cellrt.audit import format_text, operator_text, verdict
 from cellrt.errors import BadInput
+from cellrt.joblog import JobLog
 from cellrt.verdict import describe
 
 

@@ -207,7 +207,7 @@ class DriverNode:
     def _on_alive(self, node: str, alive: bool) -> None:
         # Watchdog: the runtime that commands this node vanished (crashed, hung past its lease, or
         # cut off by the network) while a motion runs. Nobody is left to stop it, so stop it here:
-        # a runtime's death is a doubt like any other (found by tests/faults/test_fault_runtime.py).
+        # a runtime's death is a doubt like any other (tests/faults/test_fault_runtime.py kills one mid-pass).
         if node == topics.RUNTIME and not alive:
             with self._lock:
                 released, self._armed_job = self._armed_job, None

@@ -64,28 +64,25 @@ _INPUT_TYPES = {
 }
 
 
-def output_type(name: str) -> str:
-    if name in _OUTPUT_TYPES:
-        return _OUTPUT_TYPES[name]
-    if re.fullmatch(r"output_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+def _variable_type(name: str, table: dict[str, str], side: str) -> str:
+    """A recipe variable's type: from the table, or a register (`<side>_int_register_<n>`, ...)."""
+    if name in table:
+        return table[name]
+    if re.fullmatch(side + r"_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
         return "INT32"
-    if re.fullmatch(r"output_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
+    if re.fullmatch(side + r"_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
         return "DOUBLE"
-    if re.fullmatch(r"output_bit_register_\d+", name):
+    if re.fullmatch(side + r"_bit_register_\d+", name):
         return "BOOL"
     return "NOT_FOUND"
+
+
+def output_type(name: str) -> str:
+    return _variable_type(name, _OUTPUT_TYPES, "output")
 
 
 def input_type(name: str) -> str:
-    if name in _INPUT_TYPES:
-        return _INPUT_TYPES[name]
-    if re.fullmatch(r"input_int_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "INT32"
-    if re.fullmatch(r"input_double_register_([0-9]|[1-3][0-9]|4[0-7])", name):
-        return "DOUBLE"
-    if re.fullmatch(r"input_bit_register_\d+", name):
-        return "BOOL"
-    return "NOT_FOUND"
+    return _variable_type(name, _INPUT_TYPES, "input")
 
 
 ZERO: dict[str, Any] = {"VECTOR3D": [0.0] * 3, "VECTOR6D": [0.0] * 6, "VECTOR6INT32": [0] * 6, "VECTOR6UINT32": [0] * 6,

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cellrt import logtarget
-from cellrt.benchmarks.faults import MAX_CYCLES, fault_plan, read_log
+from cellrt.benchmarks.fault_harness import MAX_CYCLES, fault_plan, read_log
 from cellrt.errors import BadInput
 from cellrt.recorder import McapSink, job_identity
 from fakes.plant import PlantParams

@@ -176,7 +176,7 @@ def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(ro
     assert [x for x in msgs if x.topic.endswith("/test/after")]
     end = dict(st.metadata)["recorder_end"]
     assert end["oversize"] == "5", end
-    # Five 100 MB samples took a recorder to gigabytes when they were queued; refused, at most one is in
+    # Five 100 MB samples, if queued, would take the recorder to gigabytes; refused, at most one is in
     # flight in zenoh's reassembly at a time.
     assert peak - rss0 < 400 * 1024 * 1024, (rss0, peak)
 

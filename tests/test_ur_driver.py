@@ -185,7 +185,7 @@ def test_a_controller_that_never_answers_is_an_error_within_the_deadline():
         assert time.monotonic() - t0 < 3.0
 
 
-# --- what the project's own fakes used to hide ------------------------------------------------------
+# --- what a real controller does that a convenient fake would hide ---------------------------------
 
 
 def _arm_with(ur, faults: Faults | None = None, **settings) -> UrArm:

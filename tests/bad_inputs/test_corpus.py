@@ -361,7 +361,8 @@ def _tw_huge_shape(p, raw, head):
 
 
 def _tw_unpacks_huge(p, raw, head):
-    """An extra array of 300 MB of zeros, deflated to a few hundred kB (it used to be unpacked, whole)."""
+    """An extra array of 300 MB of zeros, deflated to a few hundred kB: a reader that unpacks every
+    array, whole, before checking the names would need the 300 MB."""
     with zipfile.ZipFile(p, "w", compression=zipfile.ZIP_DEFLATED) as z:
         for k, v in raw.items():
             b = io.BytesIO()
@@ -817,7 +818,7 @@ def test_bad_cell_file_is_exit_2_one_line(case, command, file_runs):
 
 
 def test_an_unstable_twin_is_refused_unless_the_plan_allows_it(tmp_path):
-    """A with spectral radius 1.47 (re-signed): the job used to end `done` 19 mm off."""
+    """A with spectral radius 1.47 (re-signed): run, such a twin ends a job `done` 19 mm off its target."""
     from cellrt.dryrun import DryRunOptions, prepare
 
     raw, _ = _twin_raw()

@@ -7,7 +7,7 @@ stop everything) lives in cellrt/benchmarks/faults.py, shared with `cellrt bench
 from __future__ import annotations
 
 from cellrt import machine
-from cellrt.benchmarks.faults import FaultOutcome
+from cellrt.benchmarks.fault_harness import FaultOutcome
 
 KILL_BUDGET_MS = 500.0  # a SIGKILLed driver's liveliness token goes at once (1-10 ms measured)
 # A hung (SIGSTOPped) node is seen only when its lease runs out: 1 s (BusConfig.lease_ms), ~990 ms

@@ -23,7 +23,7 @@ from __future__ import annotations
 import pytest
 from faultcheck import STOP_AFTER_FAULT_MS, check_job_faulted
 
-from cellrt.benchmarks.faults import CAPTURE_FRAMES, FORCE_LIMIT, FaultCase, fault_plan, run_fault_job
+from cellrt.benchmarks.fault_harness import CAPTURE_FRAMES, FORCE_LIMIT, FaultCase, fault_plan, run_fault_job
 
 # The paper's planning and update settings (the shipped plan's are the safe-side approach): the
 # infeasibility below is a property of OSQP's precision on the trajectory these settings make.

@@ -23,7 +23,7 @@ import signal
 import pytest
 from faultcheck import HANG_BUDGET_MS, check_arm_stopped, check_job_faulted, check_state
 
-from cellrt.benchmarks.faults import FaultCase, fault_plan, run_fault_job
+from cellrt.benchmarks.fault_harness import FaultCase, fault_plan, run_fault_job
 
 CASES = [
     ("arm", "stream"), ("arm", "capture"),

@@ -19,7 +19,7 @@ import signal
 import pytest
 from faultcheck import KILL_BUDGET_MS, check_arm_stopped, check_job_faulted, check_state
 
-from cellrt.benchmarks.faults import FaultCase, fault_plan, run_fault_job
+from cellrt.benchmarks.fault_harness import FaultCase, fault_plan, run_fault_job
 
 STATES = [("home", 1), ("grip", 1), ("stream", 1), ("return", 1), ("release", 1), ("capture", 1), ("plan", 1)]
 

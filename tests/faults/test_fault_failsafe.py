@@ -10,7 +10,8 @@ import sys
 import pytest
 import rtde_control  # noqa: F401 - the real ur_rtde is what the stop path is about: missing must fail
 
-from cellrt.benchmarks.faults import MAX_CYCLES, ORPHAN_WAIT_S, fault_plan, launcher_signal_job, read_log
+from cellrt.benchmarks.fault_harness import MAX_CYCLES, fault_plan, read_log
+from cellrt.benchmarks.faults import ORPHAN_WAIT_S, launcher_signal_job
 from cellrt.benchmarks.stop_path import frozen_mid_pass
 
 STOP_BUDGET_MS = 500.0

@@ -31,7 +31,7 @@ import netsplit
 import procs
 import pytest
 
-from cellrt.benchmarks.faults import MAX_CYCLES, fault_plan, read_log
+from cellrt.benchmarks.fault_harness import MAX_CYCLES, fault_plan, read_log
 
 CELL_EP = f"tcp/{netsplit.CELL_ADDR}:7447"
 SPEED = "20"

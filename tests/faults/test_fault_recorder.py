@@ -17,7 +17,7 @@ import signal
 import pytest
 from faultcheck import HANG_BUDGET_MS, KILL_BUDGET_MS, STOP_AFTER_FAULT_MS
 
-from cellrt.benchmarks.faults import FaultCase, fault_plan, run_fault_job
+from cellrt.benchmarks.fault_harness import FaultCase, fault_plan, run_fault_job
 from cellrt.logread import LogState, iter_log
 
 

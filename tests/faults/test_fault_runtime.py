@@ -20,7 +20,7 @@ import signal
 import pytest
 from faultcheck import HANG_BUDGET_MS
 
-from cellrt.benchmarks.faults import FaultCase, fault_plan, newest_runtime_ns, run_fault_job
+from cellrt.benchmarks.fault_harness import FaultCase, fault_plan, newest_runtime_ns, run_fault_job
 from fakes.backends import HOME_POSE
 
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from cellrt.benchmarks.faults import WRITER_LIMIT_BYTES, fault_plan, writer_failure_job
+from cellrt.benchmarks.fault_harness import fault_plan
+from cellrt.benchmarks.faults import WRITER_LIMIT_BYTES, writer_failure_job
 
 
 @pytest.mark.timeout(150)

@@ -9,7 +9,7 @@ recorder and live drivers. Any doubt (a node vanishing, a device refusing or
 failing, a state timing out, a model error beyond the plan's limit, an
 infeasible plan) stops the arm and faults the job; nothing retries a motion.
 
-Why one module of about 650 lines: it is one job's sequence (preflight, the cycle's motions, the
+Why one module of about 700 lines: it is one job's sequence (preflight, the cycle's motions, the
 re-sync of a resumed job) and the reactions that may cut into it at any moment (a fault, a lost
 node, the operator's pause, resume, abort and confirm), and both share the job's events and locks
 (`cancel`, the fault cause, the pause and abort flags); apart, each half would reach into the

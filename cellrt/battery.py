@@ -209,12 +209,14 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
 
 
 # The planning methods a battery compares: the plan as shipped, and the paper's method (aim at the
-# target, RLS on the paper's triggers with P0 = p0 I, no change bound) on the same plan otherwise.
+# target, RLS of the whole B on the paper's triggers with P0 = p0 I, the toolpath as the twin's
+# input, no change bound) on the same plan otherwise.
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
     "paper": {
-        "mpc": {"method": "paper", "max_change_mm": None},
-        "adaptation": {"error_trigger_mm": 3.0, "stagnation_mm": 3.0, "forgetting": 0.9, "exclude_h2": None},
+        "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None},
+        "adaptation": {"error_trigger_mm": 3.0, "stagnation_mm": 3.0, "forgetting": 0.9, "exclude_h2": None,
+                       "mode": None},
     },
 }
 

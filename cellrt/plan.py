@@ -67,6 +67,11 @@ class AdaptationSection(_S, kw_only=True):
     # Keep P orthogonal to the h2 direction c1 (no toolpath excites it): forgetting then cannot wind
     # it up, and max_p_trace bounds only what data can correct (cellrt/twin/rls.py).
     exclude_h2: bool = False
+    # "rls": the paper's RLS of the whole B; "gain": one scalar g on the twin's B, the least-squares
+    # ratio of the measured to the predicted change over the job's forming moves (cellrt/gain.py).
+    mode: Literal["rls", "gain"] = "rls"
+    gain_min: Annotated[float, Meta(gt=0, le=100)] = 0.3
+    gain_max: Annotated[float, Meta(gt=0, le=100)] = 3.0
 
 
 class MpcSection(_S, kw_only=True):
@@ -90,6 +95,12 @@ class MpcSection(_S, kw_only=True):
     approach_prior: Annotated[float, Meta(ge=0, le=100)] = 1.0  # rho before the first measured cycle
     approach_min: Annotated[float, Meta(ge=0, le=100)] = 0.1
     approach_max: Annotated[float, Meta(ge=0, le=100)] = 3.0
+    # The strip forms only where the toolpath goes deeper than a threshold (cellrt/threshold.py):
+    # the prior of that depth (mm; None: the twin's input is the toolpath itself, the paper's).
+    threshold_mm: PosMm | None = None
+    # With a value: a move whose tracker predicted to move most changed less than this formed
+    # nothing, and the threshold is raised to its depth (None: the prior stays).
+    threshold_formed_mm: PosMm | None = None
 
 
 class EnvelopeSection(_S, kw_only=True):

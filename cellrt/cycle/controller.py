@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from cellrt import approach
+from cellrt import approach, gain
 from cellrt import messages as m
+from cellrt import threshold as thr
 from cellrt.errors import BadInput
 from cellrt.planning import CondensedMpc, MpcLimits, MpcResult, MpcWeights
 from cellrt.safety import toolpath_problem
@@ -161,6 +162,13 @@ class FormingController:
         self.u_applied: np.ndarray | None = None
         self.toolpath_applied: np.ndarray | None = None
         self.last_rel_error: float | None = None  # the twin's last relative prediction error (approach)
+        mp = plan.mpc
+        # The forming threshold's estimate (cellrt/threshold.py); None: the twin's input is the toolpath.
+        self.threshold = None if mp.threshold_mm is None else thr.Threshold(mp.threshold_mm, mp.threshold_formed_mm)
+        self.u_effective: np.ndarray | None = None  # what the twin was given for the applied move
+        a = plan.adaptation
+        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, plan.job.tolerance_mm)
+                     if a.mode == "gain" else None)
 
     # --- measurements ---------------------------------------------------------------------
 
@@ -193,17 +201,32 @@ class FormingController:
         prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
         z_ref = plan_reference(self.plan, self.twin, self.x, self.target, self.last_rel_error, self.z_target)
         res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
-        u = res.first_coeffs_mm
+        u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
-        z1 = self.twin.step(z0, u)
+        z1 = self.twin.step(z0, u_eff)
         move = Move(
             cycle=self.cycle + 1, coeffs_mm=np.asarray(u, dtype=float), toolpath_mm=np.asarray(tp.z_mm, dtype=float),
             predicted_mm=self.twin.decode(z1), predicted_reduced=self.twin.reduced(z1),
             horizon_mm=[self.twin.decode(z) for z in res.z_pred[1:]], result=res, problem=problem,
         )
         self.pred, self.u_applied, self.toolpath_applied = move.predicted_mm, move.coeffs_mm, move.toolpath_mm
+        self.u_effective = u_eff
         return move
+
+    def applied_move(self, planned: np.ndarray, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The move to run and the twin's input for it: the plan's first move itself, or (with a
+        forming threshold) its dead-zone inverse kept inside the first move's limits."""
+        planned = np.asarray(planned, dtype=float)
+        if self.threshold is None:
+            return planned, planned
+        u = thr.inverse(planned, self.threshold.mm)
+        lo, hi = self.mpc.bounds(self.mpc._z_prev(z_prev))
+        m = self.mpc.m_move
+        f = thr.max_scale(self.mpc.row_g, lo[:m], hi[:m], u)
+        if f < 1.0:
+            u = u * f
+        return u, thr.effective(u, self.threshold.mm)
 
     def begin_cycle(self) -> int:
         """The planned move is about to run: from here on everything belongs to the next cycle."""
@@ -222,8 +245,26 @@ class FormingController:
             out.model_fault = (f"the twin's prediction is {d.max_error_mm:.2f} mm off the measurement "
                                f"(limit {limit} mm): the model no longer describes the strip")
             return out
+        u_model = self.u_applied
+        if self.threshold is not None:
+            assert self.u_effective is not None
+            # What the twin was told the move does beyond the threshold; a move that formed nothing
+            # says only that the threshold is deeper (no information on the gain).
+            u_model = self.u_effective
+            learned = self.adapt and self.threshold.formed_mm is not None and self.threshold.learn(self.u_applied, self.x_prev, self.pred, self.x)
+            if learned or not u_model.any():
+                return out
+        if self.adapt and self.gain is not None:
+            # On the plan's triggers, as RLS: the update is logged with the trigger that fired.
+            if d.update and self.gain.add(self.x_prev, u_model, self.x):
+                b = self.gain.gain * self.base_twin.B
+                out.delta_b = b - self.twin.B
+                self.rls.B = b
+                self.set_b(b)
+                out.updated = True
+            return out
         if self.adapt and d.update:
-            out.delta_b = self.rls.update_from_measurement(self.twin, self.x_prev, self.u_applied, self.x)
+            out.delta_b = self.rls.update_from_measurement(self.twin, self.x_prev, u_model, self.x)
             self.set_b(self.rls.B)
             out.updated = True
         return out

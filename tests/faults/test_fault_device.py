@@ -28,7 +28,8 @@ from cellrt.benchmarks.fault_harness import CAPTURE_FRAMES, FORCE_LIMIT, FaultCa
 # The paper's planning and update settings (the shipped plan's are the safe-side approach): the
 # infeasibility below is a property of OSQP's precision on the trajectory these settings make.
 PAPER_METHOD = {'method = "safe"': 'method = "paper"', "error_trigger_mm = 0.2": "error_trigger_mm = 3.0",
-                "exclude_h2 = true": "exclude_h2 = false"}
+                "exclude_h2 = true": "exclude_h2 = false", 'mode = "gain"': 'mode = "rls"',
+                "threshold_mm = 7.0": ""}
 
 
 def run_device_fault(tmp_path, replace: dict[str, str], seed: int = 2):

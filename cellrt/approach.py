@@ -18,6 +18,11 @@ covers at most f (1 + rho) = 1 of it: the strip ends short of the target or on i
 As the twin (with RLS) predicts better, rho falls and the approach speeds up. Method "paper" aims
 at r itself (the paper's MPC).
 
+With `[mpc] overshoot_margin_mm`, a planned move is checked against that bound before it runs: if
+1 + rho times its predicted change would carry a tracker past the target by more than the margin
+(the planned reference is per tracker, the twin's shape of a move is not), the move is planned
+again with rho grown (x 1.5 + 0.25) up to `approach_max`.
+
 Everything here is a function of the logged measurements and predictions, so `cellrt replay` and
 `cellrt resume` recompute the same references.
 """
@@ -44,6 +49,21 @@ def relative_error(x_prev_mm: np.ndarray, predicted_mm: np.ndarray, measured_mm:
 def uncertainty(last: float | None, prior: float, lo: float, hi: float) -> float:
     """rho for the next move: the last cycle's relative error, clipped; the prior without one."""
     return float(np.clip(prior if last is None else last, lo, hi))
+
+
+def pessimistic_pass_mm(measured_mm: np.ndarray, predicted_mm: np.ndarray, target_mm: np.ndarray,
+                        rho: float, judged_mm: float) -> float:
+    """How far past the target the strip ends if the move does 1 + rho times its predicted change
+    (max over the trackers with more than `judged_mm` to go, in the direction they go; <= 0: short
+    of it everywhere)."""
+    x = np.asarray(measured_mm, dtype=float)
+    r = np.asarray(target_mm, dtype=float)
+    togo = r - x
+    judged = np.abs(togo) > judged_mm
+    if not judged.any():
+        return -np.inf
+    worst = x + (1.0 + rho) * (np.asarray(predicted_mm, dtype=float) - x)
+    return float(np.max(((worst - r) * np.sign(togo))[judged]))
 
 
 def reference(measured_mm: np.ndarray, target_mm: np.ndarray, rho: float) -> np.ndarray:

@@ -214,7 +214,7 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
     "paper": {
-        "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None},
+        "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None, "r": 1e-5},
         "adaptation": {"error_trigger_mm": 3.0, "stagnation_mm": 3.0, "forgetting": 0.9, "exclude_h2": None,
                        "mode": None},
     },

@@ -1,19 +1,25 @@
-"""Adapting one number instead of a matrix: a scalar gain on the twin's input response.
+"""Adapting two numbers instead of a matrix: how much the strip forms, and from what depth on.
 
 The paper's RLS corrects the whole B (d_z x 5) from one measured cycle at a time: each update is
 rank one along the applied move, fitted to a residual that also holds A's error and the scatter, so
 a small late move (where the residual is mostly scatter) can turn B along directions the next move
 uses. What the DOE twin gets wrong on a new coupon is mostly how *much* the strip forms (a stiffer
-lot, hardening, the threshold), not which shape a toolpath makes. Mode "gain" (`[adaptation] mode`)
-therefore keeps B's shape and learns its scale:
+lot, hardening) and from which depth on (the forming threshold rises as the strip hardens), not
+which shape a toolpath makes. Mode "gain" (`[adaptation] mode`) therefore keeps B's shape and learns
 
-    dp_k = predict_0(x_k, u_k) - predict_0(x_k, 0)   the base twin's predicted change from the move
-    dm_k = x_{k+1} - predict_0(x_k, 0)              the measured change beyond the free response
-    g    = clip(sum_k dp_k . dm_k / sum_k dp_k . dp_k, gain_min, gain_max),   B = g B_0
+    a gain g (B = g B_0) and the threshold T (cellrt/threshold.py)
 
-over the job's moves that the twin predicted to change the strip by more than the tolerance (the
-others are mostly scatter). One parameter from every such cycle: the estimate cannot wander off
-along directions no move excited, and it is bounded.
+from every measured cycle k of the job, with the base twin's predicted change of the applied move
+dp_k = predict_0(x_k, u_k) - predict_0(x_k, 0) (taken as linear in the move's scale, so the part of
+it beyond T is alpha_k(T) dp_k with alpha = (1 - T / D_k)+, D_k the move's depth) and the measured
+change dm_k = x_{k+1} - predict_0(x_k, 0):
+
+    (g, T) = argmin  sum_k w_k |dm_k - g alpha_k(T) dp_k|^2 / s^2  +  ((T - T_0) / sigma_T)^2
+
+with recency weights w_k = forgetting^(n-1-k) (the threshold rises as the strip hardens), s the
+cycle scatter, T on a 0.25 mm grid, g in closed form for each T and bounded. A move that formed
+nothing is data too: it says T >= its depth. Two numbers from every cycle: the estimate cannot
+wander off along directions no move excited.
 """
 
 from __future__ import annotations
@@ -22,7 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellrt.threshold import depth_mm
 from cellrt.twin.lift import Twin
+
+SCATTER_MM = 0.5  # the cycle-to-cycle scatter of a tracker (the paper's repeatability: 99 % within 1.5 mm)
+THRESHOLD_SIGMA_MM = 2.0  # how far the prior threshold may be off before the data must say so
+T_GRID_MM = np.arange(0.0, 45.25, 0.25)
 
 
 @dataclass
@@ -30,23 +41,45 @@ class GainEstimate:
     base: Twin
     lo: float = 0.3
     hi: float = 3.0
-    min_change_mm: float = 1.5  # a move predicted to change the strip less than this is not used
-    num: float = 0.0
-    den: float = 0.0
-    samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    threshold_prior_mm: float = 0.0
+    forgetting: float = 0.7
+    samples: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)  # (D, dp, dm)
+    gain: float = 1.0
+    threshold_mm: float = 0.0
 
-    @property
-    def gain(self) -> float:
-        return 1.0 if self.den <= 0.0 else float(np.clip(self.num / self.den, self.lo, self.hi))
+    def __post_init__(self) -> None:
+        self.threshold_mm = self.threshold_prior_mm
 
-    def add(self, x_prev_mm: np.ndarray, u_model: np.ndarray, x_meas_mm: np.ndarray) -> bool:
-        """One measured cycle; returns whether it was used (then `gain` may have changed)."""
-        free = self.base.predict(np.asarray(x_prev_mm, dtype=float), np.zeros_like(u_model))
-        dp = self.base.predict(np.asarray(x_prev_mm, dtype=float), np.asarray(u_model, dtype=float)) - free
-        if float(np.max(np.abs(dp))) <= self.min_change_mm:
+    def add(self, x_prev_mm: np.ndarray, u_applied_mm: np.ndarray, x_meas_mm: np.ndarray) -> bool:
+        """One measured cycle; returns whether it changed the estimate."""
+        u = np.asarray(u_applied_mm, dtype=float)
+        d = depth_mm(u)
+        if d <= 0.0:
             return False
+        x_prev = np.asarray(x_prev_mm, dtype=float)
+        free = self.base.predict(x_prev, np.zeros_like(u))
+        dp = self.base.predict(x_prev, u) - free
         dm = np.asarray(x_meas_mm, dtype=float) - free
-        self.num += float(dp @ dm)
-        self.den += float(dp @ dp)
-        self.samples.append((dp, dm))
+        self.samples.append((d, dp, dm))
+        self.gain, self.threshold_mm = self.fit()
         return True
+
+    def fit(self) -> tuple[float, float]:
+        n = len(self.samples)
+        w = self.forgetting ** (n - 1 - np.arange(n))
+        depth = np.array([s[0] for s in self.samples])
+        dp = np.stack([s[1] for s in self.samples])  # (n, 8)
+        dm = np.stack([s[2] for s in self.samples])
+        alpha = np.clip(1.0 - T_GRID_MM[:, None] / depth[None, :], 0.0, None)  # (grid, n)
+        pp = (dp * dp).sum(axis=1)  # (n,)
+        pm = (dp * dm).sum(axis=1)
+        mm = (dm * dm).sum(axis=1)
+        num = (w * alpha * pm).sum(axis=1)
+        den = (w * alpha * alpha * pp).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where(den > 1e-12, num / den, 1.0)
+        g = np.clip(g, self.lo, self.hi)
+        resid = (w * (mm - 2.0 * g[:, None] * alpha * pm + (g[:, None] * alpha) ** 2 * pp)).sum(axis=1)
+        cost = resid / SCATTER_MM**2 + ((T_GRID_MM - self.threshold_prior_mm) / THRESHOLD_SIGMA_MM) ** 2
+        i = int(np.argmin(cost))
+        return float(g[i]), float(T_GRID_MM[i])

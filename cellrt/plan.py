@@ -95,6 +95,9 @@ class MpcSection(_S, kw_only=True):
     approach_prior: Annotated[float, Meta(ge=0, le=100)] = 1.0  # rho before the first measured cycle
     approach_min: Annotated[float, Meta(ge=0, le=100)] = 0.1
     approach_max: Annotated[float, Meta(ge=0, le=100)] = 3.0
+    # With a value (method "safe"): a move whose pessimistic prediction (its predicted change times
+    # 1 + rho) passes the target at some tracker by more than this is re-planned with a larger rho.
+    overshoot_margin_mm: PosMm | None = None
     # The strip forms only where the toolpath goes deeper than a threshold (cellrt/threshold.py):
     # the prior of that depth (mm; None: the twin's input is the toolpath itself, the paper's).
     threshold_mm: PosMm | None = None

@@ -180,6 +180,7 @@ class Runtime(CycleModel):
                 last_toolpath_mm=None if recs[-1].toolpath_mm is None else np.asarray(recs[-1].toolpath_mm, dtype=float),
                 last_predicted_mm=None if recs[-1].predicted_mm is None else np.asarray(recs[-1].predicted_mm, dtype=float),
                 b_after=point.b_after, b=point.b, p=point.p, rls_updates=point.rls_updates,
+                toolpaths_mm=[None if r.toolpath_mm is None else np.asarray(r.toolpath_mm, dtype=float) for r in recs],
             ))
         except ValueError as e:
             raise BadInput(str(point.log), str(e)) from None

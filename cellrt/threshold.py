@@ -70,6 +70,39 @@ def max_scale(row_g: np.ndarray, lo: np.ndarray, hi: np.ndarray, coeffs_mm: np.n
     return max(f, 0.0)
 
 
+# The deepening that leaves the shape's higher Chebyshev terms alone: z = -(1 + s) / 2 on s in [-1, 1],
+# a ramp from 0 at the start to -1 mm at the end (T0 = T1 = -1/2; it starts at 0, h2).
+RAMP = np.array([-0.5, -0.5, 0.0, 0.0, 0.0])
+
+
+def deepen(planned_mm: np.ndarray, threshold_mm: float, row_g: np.ndarray, lo: np.ndarray,
+           hi: np.ndarray) -> np.ndarray:
+    """The toolpath to run for the planned effective move: of the inverse (the plan scaled to T
+    deeper) and the plan plus T of the ramp (which keeps the box's tight T2..T4 where they are),
+    the first if it stays inside the first move's rows (lo <= row_g u <= hi), else the deeper of
+    the two pulled back onto them. A plan of no pass stays no pass."""
+    planned = np.asarray(planned_mm, dtype=float)
+    if depth_mm(planned) <= 0.0:
+        return planned.copy()
+    scaled = inverse(planned, threshold_mm)
+    f = max_scale(row_g, lo, hi, scaled)
+    if f >= 1.0:
+        return scaled
+    scaled = scaled * f
+    step = threshold_mm * RAMP[: len(planned)]
+    # The largest share s <= 1 of the ramp with lo <= row_g (planned + s step) <= hi (planned is inside).
+    a, b = row_g @ planned, row_g @ step
+    s = 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up, down = b > 1e-12, b < -1e-12
+        if up.any():
+            s = min(s, float(np.min((hi[up] - a[up]) / b[up])))
+        if down.any():
+            s = min(s, float(np.min((lo[down] - a[down]) / b[down])))
+    ramped = planned + max(s, 0.0) * step
+    return ramped if depth_mm(ramped) > depth_mm(scaled) + 1e-9 else scaled
+
+
 @dataclass
 class Threshold:
     """The job's estimate of the forming threshold depth (mm)."""

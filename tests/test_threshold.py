@@ -112,21 +112,30 @@ def test_a_planned_move_on_the_limits_is_pulled_back_onto_them(setup):
                                atol=1e-9)
 
 
-def test_the_gain_is_the_least_squares_ratio_of_measured_to_predicted_change(setup):
+def test_the_gain_and_threshold_fit_what_the_strip_did(setup):
     plan, twin = setup
     x0 = np.zeros(8)
-    u = _path(-10.0, 2.0, 0.3, 0.1)
+    u = _path(-14.0, 2.0, 0.3, 0.1)
+    d = thr.depth_mm(u)
     free = twin.predict(x0, np.zeros(5))
     dp = twin.predict(x0, u) - free
-    g = gain.GainEstimate(twin, 0.3, 3.0, 1.5)
-    assert g.gain == 1.0  # no data: the twin as trained
-    assert g.add(x0, u, free + 0.6 * dp)
-    assert g.gain == pytest.approx(0.6)
-    assert not g.add(x0, 0.01 * u, free)  # predicted below the tolerance: scatter, not used
-    assert g.gain == pytest.approx(0.6)
-    g2 = gain.GainEstimate(twin, 0.3, 3.0, 1.5)
-    g2.add(x0, u, free + 10.0 * dp)
-    assert g2.gain == 3.0  # bounded
+    g = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=5.0)
+    assert (g.gain, g.threshold_mm) == (1.0, 5.0)  # no data: the twin and the prior
+    # A strip that forms 1.6 x what the twin says beyond 5 mm: one cycle is fitted at the prior.
+    assert g.add(x0, u, free + 1.6 * (1 - 5.0 / d) * dp)
+    assert g.threshold_mm == 5.0 and g.gain == pytest.approx(1.6, rel=1e-6)
+    # A shallower move of the same shape that formed nothing: the threshold is at least its depth,
+    # and the gain rises to explain the first move with it.
+    assert g.add(x0, 0.4 * u, free)
+    assert g.threshold_mm == pytest.approx(0.4 * d, abs=0.5) and g.gain > 1.6
+    # Two moves that formed as a 2 x gain beyond 8 mm would: both numbers found.
+    g2 = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=6.0)
+    for s in (1.0, 1.5):
+        g2.add(x0, s * u, free + 2.0 * max(0.0, 1 - 8.0 / (s * d)) * s * dp)
+    assert g2.threshold_mm == pytest.approx(8.0, abs=0.5) and g2.gain == pytest.approx(2.0, rel=0.1)
+    g3 = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=0.0)
+    g3.add(x0, u, free + 50.0 * dp)
+    assert g3.gain == 3.0  # bounded
 
 
 def test_mode_gain_scales_b_and_nothing_else(setup):
@@ -142,8 +151,8 @@ def test_mode_gain_scales_b_and_nothing_else(setup):
     free = twin.predict(np.zeros(8), np.zeros(5))
     ctl.observe(free + 0.5 * (move.predicted_mm - free))
     up = ctl.update()
-    assert up.updated
-    np.testing.assert_allclose(ctl.twin.B, 0.5 * twin.B, rtol=1e-9)
+    assert up.updated and ctl.gain.gain == pytest.approx(0.5, rel=1e-6)
+    np.testing.assert_allclose(ctl.twin.B, ctl.gain.gain * twin.B, rtol=1e-12)
     np.testing.assert_allclose(ctl.twin.A, twin.A)
     static = FormingController(p, twin, False)
     static.observe(np.zeros(8))
@@ -151,3 +160,88 @@ def test_mode_gain_scales_b_and_nothing_else(setup):
     static.begin_cycle()
     static.observe(np.zeros(8))
     assert not static.update().updated and np.array_equal(static.twin.B, twin.B)
+
+
+def test_deepening_keeps_a_box_bound_plan_on_the_box_and_adds_the_ramp():
+    from cellrt.planning import MpcLimits
+    from cellrt.planning.condensed import CondensedMpc
+
+    plan = planlib.load(ROOT / "plans" / "large-deformation.toml")
+    twin = twinfile.load(plan.twin_path)
+    mp = plan.mpc
+    mpc = CondensedMpc(twin.A, twin.B, horizon=2, limits=MpcLimits(
+        z_min_mm=plan.envelope.z_min_mm, z_max_mm=plan.envelope.z_max_mm, coeff_min_mm=np.asarray(mp.coeff_min_mm),
+        coeff_max_mm=np.asarray(mp.coeff_max_mm), end_margin_mm=mp.end_margin_mm), u_scale=twin.u_scale)
+    lo, hi = mpc.bounds(None)
+    m = mpc.m_move
+    planned = _path(-6.0, 8.0, 1.0, 0.5)  # T2..T4 on the box: scaling it up would leave the box
+    assert thr.max_scale(mpc.row_g, lo[:m], hi[:m], thr.inverse(planned, 7.0)) < 1.0
+    run = thr.deepen(planned, 7.0, mpc.row_g, lo[:m], hi[:m])
+    np.testing.assert_allclose(run[2:], planned[2:])  # the shape's terms stay where the plan put them
+    # The end of the path goes the threshold deeper (the ramp is -1 mm there), and so does the path.
+    assert chebyshev.evaluate(run)[-1] == pytest.approx(chebyshev.evaluate(planned)[-1] - 7.0)
+    assert thr.depth_mm(run) > thr.depth_mm(planned) + 3.0
+    assert np.all(mpc.row_g @ run >= lo[:m] - 1e-9) and np.all(mpc.row_g @ run <= hi[:m] + 1e-9)
+    free = _path(-6.0, 2.0, 0.2, 0.1)  # room in the box: the shape-keeping inverse
+    np.testing.assert_allclose(thr.deepen(free, 7.0, mpc.row_g, lo[:m], hi[:m]), thr.inverse(free, 7.0))
+
+
+def test_the_pessimistic_pass_is_how_far_past_the_target_a_bigger_move_ends():
+    from cellrt import approach
+
+    x = np.zeros(8)
+    r = np.array([0, 0, 0, -1.0, -4, -8, -12, -16])
+    pred = 0.6 * r
+    # 0.9 of the way at every judged tracker: short by 0.4 mm where the least was to go (4 mm)
+    assert approach.pessimistic_pass_mm(x, pred, r, 0.5, 1.5) == pytest.approx(-0.1 * 4)
+    assert approach.pessimistic_pass_mm(x, pred, r, 1.0, 1.5) == pytest.approx(0.2 * 16)  # 1.2: past by 3.2
+    assert approach.pessimistic_pass_mm(r, r, r, 1.0, 1.5) == -np.inf  # nothing left to go
+
+
+def test_the_overshoot_guard_replans_until_the_pessimistic_outcome_stays_short(setup):
+    from cellrt import approach
+
+    plan, twin = setup
+    x = np.zeros(8)
+    settings = {"approach_min": 0.1, "approach_prior": 0.1, "threshold_mm": None}
+    loose = _controller(plan, twin, 0.2, **settings)
+    loose.observe(x)
+    m0 = loose.plan_next()
+    guarded = _controller(plan, twin, 0.2, **settings, overshoot_margin_mm=0.05)
+    guarded.observe(x)
+    m1 = guarded.plan_next()
+    target = guarded.target
+    # Aimed 1/1.1 of the way, 1.1 x the twin's shape of that move passes some tracker's target:
+    assert m0.rho == 0.1 and approach.pessimistic_pass_mm(x, m0.predicted_mm, target, 0.1, 1.5) > 0.05
+    # so the guarded controller planned again, more cautiously, until it does not.
+    assert m1.rho > 0.1
+    assert approach.pessimistic_pass_mm(x, m1.predicted_mm, target, m1.rho, 1.5) <= 0.05 or m1.rho == plan.mpc.approach_max
+    assert np.max(np.abs(m1.predicted_mm - x)) < np.max(np.abs(m0.predicted_mm - x))
+
+
+def test_a_restored_controller_has_the_same_gain_threshold_and_next_move(setup):
+    """A resumed job (cellrt/resume.py) rebuilds the estimate from the log's cycle records."""
+    from cellrt.cycle.controller import Restored
+    from fakes.plant import Plant, PlantParams
+
+    plan, twin = setup
+    plant = Plant(PlantParams.from_dict({k: v for k, v in plan.fake.items() if k != "seed"}, "fake"), seed=3, coupon=0)
+    ctl = FormingController(plan, twin, True)
+    ctl.observe(plant.deflection_mm())
+    measured, toolpaths, b_after = [ctl.x.copy()], [None], {}
+    for _ in range(3):
+        move = ctl.plan_next()
+        ctl.begin_cycle()
+        plant.run_cycle(move.toolpath_mm)
+        ctl.observe(plant.deflection_mm())
+        if ctl.update().updated:
+            b_after[ctl.cycle] = ctl.twin.B.copy()
+        measured.append(ctl.x.copy())
+        toolpaths.append(move.toolpath_mm.copy())
+    assert len(b_after) >= 2 and ctl.gain.gain != 1.0
+    back = FormingController(plan, twin, True)
+    back.restore(Restored(cycle=3, measured_mm=measured, last_toolpath_mm=toolpaths[-1], last_predicted_mm=ctl.pred,
+                          b_after=b_after, b=ctl.twin.B.copy(), toolpaths_mm=toolpaths))
+    assert back.gain.gain == pytest.approx(ctl.gain.gain, rel=1e-9)
+    assert back.threshold.mm == ctl.threshold.mm
+    np.testing.assert_allclose(back.plan_next().coeffs_mm, ctl.plan_next().coeffs_mm, atol=1e-9)

@@ -106,6 +106,7 @@ class Move:
     horizon_mm: list[np.ndarray]  # the decoded predictions after each planned move
     result: MpcResult  # the whole plan
     problem: str = ""  # why this toolpath must not run ('' if it may): never expected, never ignored
+    rho: float | None = None  # the safe-side approach's uncertainty the move was planned with
 
 
 @dataclass
@@ -138,6 +139,7 @@ class Restored:
     b: np.ndarray | None = None
     p: np.ndarray | None = None
     rls_updates: int = 0
+    toolpaths_mm: list[np.ndarray | None] = field(default_factory=list)  # cycles 0..cycle (None: cycle 0)
 
 
 class FormingController:
@@ -167,7 +169,7 @@ class FormingController:
         self.threshold = None if mp.threshold_mm is None else thr.Threshold(mp.threshold_mm, mp.threshold_formed_mm)
         self.u_effective: np.ndarray | None = None  # what the twin was given for the applied move
         a = plan.adaptation
-        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, plan.job.tolerance_mm)
+        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, mp.threshold_mm or 0.0)
                      if a.mode == "gain" else None)
 
     # --- measurements ---------------------------------------------------------------------
@@ -199,16 +201,29 @@ class FormingController:
         assert self.x is not None, "no measurement to plan from"
         z0 = self.twin.lift(self.x)
         prev = self.toolpath_applied if self.plan.mpc.max_change_mm is not None else None
+        mp = self.plan.mpc
+        rho: float | None = None
         z_ref = plan_reference(self.plan, self.twin, self.x, self.target, self.last_rel_error, self.z_target)
         res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
         u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
+        if mp.method == "safe":
+            rho = approach.uncertainty(self.last_rel_error, mp.approach_prior, mp.approach_min, mp.approach_max)
+        if rho is not None and mp.overshoot_margin_mm is not None:
+            # The safe side at every tracker: grow rho until the pessimistic outcome stays short.
+            while rho < mp.approach_max and approach.pessimistic_pass_mm(
+                    self.x, self.twin.decode(self.twin.step(z0, u_eff)), self.target, rho,
+                    self.plan.job.tolerance_mm) > mp.overshoot_margin_mm:
+                rho = min(1.5 * rho + 0.25, mp.approach_max)
+                z_ref = self.twin.lift(approach.reference(self.x, self.target, rho))
+                res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
+                u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
         z1 = self.twin.step(z0, u_eff)
         move = Move(
             cycle=self.cycle + 1, coeffs_mm=np.asarray(u, dtype=float), toolpath_mm=np.asarray(tp.z_mm, dtype=float),
             predicted_mm=self.twin.decode(z1), predicted_reduced=self.twin.reduced(z1),
-            horizon_mm=[self.twin.decode(z) for z in res.z_pred[1:]], result=res, problem=problem,
+            horizon_mm=[self.twin.decode(z) for z in res.z_pred[1:]], result=res, problem=problem, rho=rho,
         )
         self.pred, self.u_applied, self.toolpath_applied = move.predicted_mm, move.coeffs_mm, move.toolpath_mm
         self.u_effective = u_eff
@@ -220,12 +235,9 @@ class FormingController:
         planned = np.asarray(planned, dtype=float)
         if self.threshold is None:
             return planned, planned
-        u = thr.inverse(planned, self.threshold.mm)
         lo, hi = self.mpc.bounds(self.mpc._z_prev(z_prev))
         m = self.mpc.m_move
-        f = thr.max_scale(self.mpc.row_g, lo[:m], hi[:m], u)
-        if f < 1.0:
-            u = u * f
+        u = thr.deepen(planned, self.threshold.mm, self.mpc.row_g, lo[:m], hi[:m])
         return u, thr.effective(u, self.threshold.mm)
 
     def begin_cycle(self) -> int:
@@ -245,24 +257,28 @@ class FormingController:
             out.model_fault = (f"the twin's prediction is {d.max_error_mm:.2f} mm off the measurement "
                                f"(limit {limit} mm): the model no longer describes the strip")
             return out
+        if self.gain is not None:
+            # The gain and the threshold from the job's measured cycles (cellrt/gain.py), on the
+            # plan's triggers as RLS, so that the update is logged with the trigger that fired.
+            if self.adapt and d.update and self.gain.add(self.x_prev, self.u_applied, self.x):
+                b = self.gain.gain * self.base_twin.B
+                out.delta_b = b - self.twin.B
+                self.rls.B = b
+                self.set_b(b)
+                if self.threshold is not None:
+                    self.threshold.mm = self.gain.threshold_mm
+                out.updated = True
+            return out
         u_model = self.u_applied
         if self.threshold is not None:
             assert self.u_effective is not None
             # What the twin was told the move does beyond the threshold; a move that formed nothing
             # says only that the threshold is deeper (no information on the gain).
             u_model = self.u_effective
-            learned = self.adapt and self.threshold.formed_mm is not None and self.threshold.learn(self.u_applied, self.x_prev, self.pred, self.x)
+            learned = (self.adapt and self.threshold.formed_mm is not None
+                       and self.threshold.learn(self.u_applied, self.x_prev, self.pred, self.x))
             if learned or not u_model.any():
                 return out
-        if self.adapt and self.gain is not None:
-            # On the plan's triggers, as RLS: the update is logged with the trigger that fired.
-            if d.update and self.gain.add(self.x_prev, u_model, self.x):
-                b = self.gain.gain * self.base_twin.B
-                out.delta_b = b - self.twin.B
-                self.rls.B = b
-                self.set_b(b)
-                out.updated = True
-            return out
         if self.adapt and d.update:
             out.delta_b = self.rls.update_from_measurement(self.twin, self.x_prev, u_model, self.x)
             self.set_b(self.rls.B)
@@ -305,6 +321,14 @@ class FormingController:
             self.mpc.solve(self.twin.lift(np.asarray(x)), self.z_target, warm_start=False)
         if r.cycle in r.b_after:
             self.set_b(r.b_after[r.cycle])
+        if self.gain is not None and self.adapt:
+            # The gain and the threshold are fitted to every updated cycle: the same cycles again.
+            for k in sorted(r.b_after):
+                tp = r.toolpaths_mm[k] if 0 < k < len(r.toolpaths_mm) else None
+                if tp is not None:
+                    self.gain.add(r.measured_mm[k - 1], chebyshev.fit(np.asarray(tp, dtype=float)), r.measured_mm[k])
+            if self.threshold is not None:
+                self.threshold.mm = self.gain.threshold_mm
         if r.b is not None:
             self.rls.B = r.b.copy()
             if r.p is not None:

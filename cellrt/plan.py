@@ -301,6 +301,9 @@ def _check(plan: Plan, where: str) -> None:
         raise BadInput(f"{where}: envelope", f"z_min_mm ({e.z_min_mm}) must be below z_max_mm ({e.z_max_mm})")
     if not e.z_min_mm <= 0.0 <= e.z_max_mm:
         raise BadInput(f"{where}: envelope", "every toolpath starts at z = 0, so the envelope must contain 0")
+    if plan.adaptation.gain_min > plan.adaptation.gain_max:
+        raise BadInput(f"{where}: adaptation.gain_min",
+                       f"must not exceed adaptation.gain_max ({plan.adaptation.gain_max})")
     if mpc.approach_min > mpc.approach_max:
         raise BadInput(f"{where}: mpc.approach_min", f"must not exceed mpc.approach_max ({mpc.approach_max})")
     if any(lo >= hi for lo, hi in zip(mpc.coeff_min_mm, mpc.coeff_max_mm, strict=True)):

@@ -49,6 +49,10 @@ class JobSection(_S, kw_only=True):
     tolerance_mm: PosMm = 1.5
     twin: str = ""
     description: str = ""
+    # With a value (the cycle scatter, mm): stop short of the tolerance when no pass can help, i.e.
+    # every tracker still out of tolerance is past its target (a bent strip cannot be bent back), or
+    # the next planned pass is predicted to improve max |x - r| by less than this.
+    stop_without_gain_mm: PosMm | None = None
 
 
 class TargetSection(_S, kw_only=True):

@@ -152,7 +152,7 @@ class _Replayer:
             stop = ctl.should_stop()
             logged_next = any((k + 1) in d for d in (self.log.plans, self.log.toolpaths, self.log.cycles))
             if stop.stop:
-                self._stopped(k, stop.max_error_mm, logged_next)
+                self._stopped(k, stop.max_error_mm, logged_next, stop.reason)
                 return
             if not logged_next:
                 self._log_ends(k, stop.max_error_mm)
@@ -170,8 +170,10 @@ class _Replayer:
             if not self._update(c):
                 return
 
-    def _stopped(self, k: int, err: float, logged_next: bool) -> None:
-        why = "tolerance reached" if err < self.plan.job.tolerance_mm else "max cycles reached"
+    def _stopped(self, k: int, err: float, logged_next: bool, reason: str = "") -> None:
+        why = {"overshot": "every tracker out of tolerance is past its target",
+               "no_gain": "no pass is predicted to improve the error by the cycle scatter"}.get(reason) or (
+            "tolerance reached" if err < self.plan.job.tolerance_mm else "max cycles reached")
         self.stop = {"after_cycle": k, "reason": why, "max_error_mm": err}
         if logged_next:
             c = _Cycle(k + 1)

@@ -563,6 +563,12 @@ class Runtime(CycleModel):
                           f"{self.plan.job.tolerance_mm} mm: done")
         elif stop.reason == "max_cycles":
             self.progress(f"cycle {self.cycle}: max cycles reached, max error {stop.max_error_mm:.2f} mm")
+        elif stop.reason == "overshot":
+            self.progress(f"cycle {self.cycle}: max error {stop.max_error_mm:.2f} mm, every tracker out of tolerance "
+                          "is past its target: no pass can bring it back, stopping")
+        elif stop.reason == "no_gain":
+            self.progress(f"cycle {self.cycle}: max error {stop.max_error_mm:.2f} mm, no pass is predicted to improve "
+                          f"it by {self.plan.job.stop_without_gain_mm} mm (the cycle scatter): stopping")
         return stop.stop
 
     def _plan(self) -> None:

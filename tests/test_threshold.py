@@ -245,3 +245,56 @@ def test_a_restored_controller_has_the_same_gain_threshold_and_next_move(setup):
     assert back.gain.gain == pytest.approx(ctl.gain.gain, rel=1e-9)
     assert back.threshold.mm == ctl.threshold.mm
     np.testing.assert_allclose(back.plan_next().coeffs_mm, ctl.plan_next().coeffs_mm, atol=1e-9)
+
+
+def _stopper(plan, twin, scatter):
+    p = copy.deepcopy(plan)
+    p.job.stop_without_gain_mm = scatter
+    return FormingController(p, twin, True)
+
+
+def test_no_pass_when_every_tracker_off_is_past_its_target(setup):
+    plan, twin = setup
+    ctl = _stopper(plan, twin, 0.5)
+    r = ctl.target
+    ctl.observe(np.zeros(8))
+    ctl.plan_next()
+    ctl.begin_cycle()
+    past = r.copy()
+    past[5:] -= 3.0  # trackers 5..7 bent 3 mm too far, the rest on target
+    ctl.observe(past)
+    stop = ctl.should_stop()
+    assert stop.stop and stop.reason == "overshot"
+    short = r.copy()
+    short[5:] -= 3.0
+    short[3] += 3.0  # one tracker still short of its target: a pass may help it
+    ctl.observe(short)
+    assert ctl.should_stop().reason != "overshot"
+
+
+def test_no_pass_whose_predicted_gain_is_below_the_scatter(setup):
+    plan, twin = setup
+    x = np.asarray(plan.target.deflection_mm) / 2.0
+    ref = _stopper(plan, twin, None)
+    ref.observe(np.zeros(8))
+    ref.plan_next()
+    ref.begin_cycle()
+    ref.observe(x)
+    expected = ref.plan_next()
+    # Half way there, the next pass is predicted to gain mm, not a hundred of them:
+    never = _stopper(plan, twin, 100.0)
+    never.observe(np.zeros(8))
+    never.plan_next()
+    never.begin_cycle()
+    never.observe(x)
+    stop = never.should_stop()
+    assert stop.stop and stop.reason == "no_gain"
+    # and with a gain to make the job goes on, with the same next move as without the rule.
+    goes = _stopper(plan, twin, 0.5)
+    goes.observe(np.zeros(8))
+    first = goes.plan_next()
+    goes.begin_cycle()
+    goes.observe(x)
+    assert not goes.should_stop().stop
+    assert np.array_equal(goes.toolpath_applied, first.toolpath_mm)  # the check left the applied move alone
+    np.testing.assert_allclose(goes.plan_next().coeffs_mm, expected.coeffs_mm, atol=1e-12)

@@ -123,7 +123,7 @@ class Update:
 @dataclass
 class Stop:
     stop: bool
-    reason: str  # "tolerance" | "max_cycles" | ""
+    reason: str  # "tolerance" | "max_cycles" | "overshot" | "no_gain" | ""
     max_error_mm: float
 
 
@@ -159,6 +159,7 @@ class FormingController:
         self.z_target = twin.lift(self.target)
         self.cycle = 0
         self.x: np.ndarray | None = None
+        self.x0: np.ndarray | None = None  # the initial shape (which way each tracker has to go)
         self.x_prev: np.ndarray | None = None
         self.pred: np.ndarray | None = None
         self.u_applied: np.ndarray | None = None
@@ -177,6 +178,8 @@ class FormingController:
     def observe(self, x_mm: np.ndarray) -> None:
         """A measured shape: the current one becomes the previous one."""
         self.x_prev, self.x = self.x, np.asarray(x_mm, dtype=float)
+        if self.x0 is None:
+            self.x0 = self.x
 
     def max_error_mm(self) -> float:
         assert self.x is not None, "no measurement yet"
@@ -190,7 +193,35 @@ class FormingController:
             return Stop(True, "tolerance", err)
         if self.cycle >= self.plan.job.max_cycles:
             return Stop(True, "max_cycles", err)
+        scatter = self.plan.job.stop_without_gain_mm
+        if scatter is not None and self.cycle > 0:
+            why = self.no_gain(scatter)
+            if why:
+                return Stop(True, why, err)
         return Stop(False, "", err)
+
+    def no_gain(self, scatter_mm: float) -> str:
+        """Why no further pass can help ("overshot", "no_gain"), or ''.
+
+        Overshot: every tracker out of tolerance is past its target in the direction it moved from
+        the initial shape; passes only bend further. No gain: the next plan's predicted max |x - r|
+        is not at least `scatter_mm` better than now (the plan is made and forgotten: the planner
+        is cold, so the pass planned next, if any, is the same)."""
+        assert self.x is not None and self.x0 is not None
+        tol = self.plan.job.tolerance_mm
+        off = np.abs(self.x - self.target) >= tol
+        togo = self.target - self.x0
+        past = (self.x - self.target) * np.sign(togo) > 0
+        if off.any() and np.all(past[off]):
+            return "overshot"
+        kept = (self.pred, self.u_applied, self.toolpath_applied, self.u_effective)
+        try:
+            move = self.plan_next()
+        finally:
+            self.pred, self.u_applied, self.toolpath_applied, self.u_effective = kept
+        if self.max_error_mm() - float(np.max(np.abs(move.predicted_mm - self.target))) < scatter_mm:
+            return "no_gain"
+        return ""
 
     def plan_next(self, job_id: str = "") -> Move:
         """Plan from the current measurement; raises MpcError when no plan exists.
@@ -309,6 +340,7 @@ class FormingController:
                 raise ValueError(f"B in the log is {b.shape}, the twin's is {self.base_twin.B.shape}")
         self.cycle = r.cycle
         self.x = np.asarray(r.measured_mm[-1], dtype=float)
+        self.x0 = np.asarray(r.measured_mm[0], dtype=float)
         self.x_prev = np.asarray(r.measured_mm[-2], dtype=float) if len(r.measured_mm) > 1 else None
         if r.last_toolpath_mm is not None:
             self.toolpath_applied = np.asarray(r.last_toolpath_mm, dtype=float)

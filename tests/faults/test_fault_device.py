@@ -29,7 +29,8 @@ from cellrt.benchmarks.fault_harness import CAPTURE_FRAMES, FORCE_LIMIT, FaultCa
 # infeasibility below is a property of OSQP's precision on the trajectory these settings make.
 PAPER_METHOD = {'method = "safe"': 'method = "paper"', "error_trigger_mm = 0.2": "error_trigger_mm = 3.0",
                 "exclude_h2 = true": "exclude_h2 = false", 'mode = "gain"': 'mode = "rls"',
-                "threshold_mm = 7.0": "", "r = 1e-3": "r = 1e-5"}
+                "threshold_mm = 7.0": "", "r = 1e-3": "r = 1e-5",
+                "stop_without_gain_mm = 0.5": ""}
 
 
 def run_device_fault(tmp_path, replace: dict[str, str], seed: int = 2):

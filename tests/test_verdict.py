@@ -36,19 +36,35 @@ def _job_end(log) -> dict:
 TOLERANCE = 0.05  # mm: tighter than any job reaches in 6 cycles, so the job runs out of cycles
 
 
-@pytest.fixture(scope="module")
-def not_met(tmp_path_factory):
-    """A job that ends short of its tolerance: the shipped plan, with a tolerance it cannot meet."""
-    d = tmp_path_factory.mktemp("nm")
+def _tight_job(d, stop_rule: bool):
     text = (ROOT / "plans" / "large-deformation.toml").read_text()
     text = text.replace("tolerance_mm = 1.5", f"tolerance_mm = {TOLERANCE}").replace(
         'twin = "twins/default.twin.npz"', f'twin = "{ROOT / "plans" / "twins" / "default.twin.npz"}"')
+    if not stop_rule:
+        text = text.replace("stop_without_gain_mm = 0.5", "")
     plan = d / "tight.toml"
     plan.write_text(text)
     log = d / "tight.mcap"
     r = subprocess.run([sys.executable, "-m", "cellrt.cli", "dry-run", str(plan), "--log", str(log)],
                        cwd=ROOT, capture_output=True, text=True, timeout=180)
     return log, r
+
+
+@pytest.fixture(scope="module")
+def not_met(tmp_path_factory):
+    """A job that ends short of its tolerance: the shipped plan, with a tolerance it cannot meet and
+    without the rule that stops when no pass can gain (so it runs out of cycles)."""
+    return _tight_job(tmp_path_factory.mktemp("nm"), stop_rule=False)
+
+
+def test_a_job_the_stopping_rule_ends_short_of_its_tolerance_is_not_met(tmp_path) -> None:
+    """The shipped plan's stopping rule: once no pass is predicted to gain the cycle scatter, the job
+    ends before its last cycle, done and not met, and says why."""
+    log, r = _tight_job(tmp_path, stop_rule=True)
+    assert r.returncode == 3, r.stderr[-2000:]
+    end = _job_end(log)
+    assert end["outcome"] == "done" and end["verdict"] == "not_met" and end["cycles"] < 6
+    assert "stopping" in r.stderr and ("past its target" in r.stderr or "predicted to improve" in r.stderr)
 
 
 def test_a_job_that_misses_its_tolerance_says_so_and_exits_3(not_met) -> None:

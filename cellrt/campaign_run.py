@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import statistics
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,11 +124,10 @@ def _next_part(man: cp.Manifest) -> int:
 
 
 def run_campaign(opts: CampaignOptions) -> tuple[int, cp.Manifest, Path]:
-    from cellrt import jobfile
-    from cellrt.dryrun import check_recorder, stop_cell, wait_recorder
-    from cellrt.launch import ProcessGroup, start_router
+    from cellrt.cell_preflight import start_drivers
+    from cellrt.dryrun import start_fakes
+    from cellrt.orchestration import Launch, job_processes, wait_recorder
     from cellrt.recorder import fresh_log_path
-    from fakes.cell import FakeCellConfig
 
     t0 = time.monotonic()
     s = _prepare(opts)
@@ -156,52 +154,29 @@ def run_campaign(opts: CampaignOptions) -> tuple[int, cp.Manifest, Path]:
     if point is None:  # the first part to run takes a fresh coupon: the old strip leaves the (fake) cell
         strip.unlink(missing_ok=True)
     cell_bus, joined, bus_file = _cell_bus(opts, s, cell_id)
-    endpoint = cell_bus.connect_endpoint
-    child_logs = Path(tempfile.mkdtemp(prefix="cellrt-campaign-"))
-    code = 1
-    creds = cell_bus.credentials
-    # `cellrt ctl` (confirm a coupon, pause, abort) finds the campaign's current part from here.
-    with cell_bus, ProcessGroup(child_logs) as group, jobfile.registered(
-            endpoint, cell_id, plan.job.name, kind="campaign", log=str(folder),
-            credentials_dir=str(creds.dir) if creds is not None else None,
-            bus_config=str(bus_file) if bus_file else None) as entry:
-        try:
-            if not joined:
-                start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
-            setup_log = fresh_log_path(folder, f"recorder-{time.strftime('%Y%m%d-%H%M%S')}")
-            # No --job-id: this recorder records every part, each into its own log (--split-jobs).
-            recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
-                                          "--out", str(setup_log), "--split-jobs", str(folder))
-            coupon0 = interrupted.coupon if interrupted is not None else first
-            if s.cell is not None:
-                _start_cell_drivers(group, cell_bus, cell_id, s.cell, opts.cell, say)
-            else:
-                # The fake strip belongs to the campaign: a resumed campaign's world continues it.
-                if man.devices == "protocol":
-                    from fakes.protocol_cell import ProtocolCellConfig
-                    from fakes.protocol_cell import start as start_protocol
+    coupon0 = interrupted.coupon if interrupted is not None else first
+    setup_log = fresh_log_path(folder, f"recorder-{time.strftime('%Y%m%d-%H%M%S')}")
 
-                    start_protocol(group, ProtocolCellConfig(endpoint, cell_id, _plant(plan), man.seed, coupon0,
-                                                             opts.speed, work_dir=child_logs, state_file=strip,
-                                                             job_id=man.campaign_id, cell_bus=cell_bus))
-                else:
-                    from fakes.cell import start
+    def devices(group, child_logs: Path, recorder) -> str:  # noqa: ANN001
+        if s.cell is not None:
+            start_drivers(group, cell_bus, cell_id, s.cell, opts.cell, say)
+            return s.cell.text
+        # The fake strip belongs to the campaign: a resumed campaign's world continues it.
+        text = start_fakes(group, cell_bus, cell_id, man.devices, _plant(plan), man.seed, coupon0, opts.speed,
+                           (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, man.campaign_id, child_logs)
+        wait_recorder(group, recorder, cell_bus.config("launcher"), cell_id)
+        return text
 
-                    start(group, FakeCellConfig(endpoint, cell_id, _plant(plan), man.seed, coupon0, opts.speed,
-                                                (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip,
-                                                man.campaign_id, cell_bus))
-                wait_recorder(group, recorder, cell_bus.config("launcher"), cell_id)
-            say(f"campaign {man.campaign_id}: {man.devices} cell up on {endpoint}; parts {first + 1}..{man.parts} "
-                f"of {man.parts} into {folder}")
-            code = _parts(s, opts, cell_bus, first, point, say, entry)
-        finally:
-            stop_cell(group)
-    check_recorder(recorder, setup_log, child_logs)
+    # No --job-id: this recorder records every part, each into its own log (--split-jobs). `cellrt ctl`
+    # (confirm a coupon, pause, abort) finds the campaign's current part from the job file.
+    launch = Launch(cell_bus, cell_id, plan.job.name, "campaign", setup_log, devices, ["--split-jobs", str(folder)],
+                    bus_file=bus_file, with_router=not joined, registered_log=str(folder), temp_prefix="cellrt-campaign-")
+    with job_processes(launch) as running:
+        say(f"campaign {man.campaign_id}: {man.devices} cell up on {cell_bus.connect_endpoint}; parts {first + 1}..{man.parts} "
+            f"of {man.parts} into {folder}")
+        code = _parts(s, opts, cell_bus, first, point, say, running.entry)
     _close_logs(folder, man)
     cp.write_manifest(folder, man)
-    import shutil
-
-    shutil.rmtree(child_logs, ignore_errors=True)
     return code, man, folder
 
 
@@ -233,18 +208,6 @@ def _close_logs(folder: Path, man: cp.Manifest) -> None:
     it may lag behind the parts, so an entry written at a part's end can miss a log)."""
     for e in man.entries:
         e.logs = cp.logs_of(folder, e)
-
-
-def _start_cell_drivers(group, cell_bus, cell_id: str, cell, cell_path: str, say) -> None:  # noqa: ANN001
-    from cellrt import topics
-    from cellrt.cell_preflight import wait_for_drivers
-
-    for node in topics.DRIVERS:
-        group.start(node, ["-m", "drivers.run", node, *cell_bus.args(node), "--cell", str(cell_path), "--cell-id", cell_id])
-    say(f"preflight: connecting to the arm at {cell.arm.host}, the gripper at {cell.gripper_host}, the Vicon at {cell.vicon.host}")
-    connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
-                    cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
-    wait_for_drivers(group, cell_bus, cell_id, connect_s + 15.0)
 
 
 def _resume_point(folder: Path, e: cp.PartEntry, say):  # noqa: ANN001
@@ -283,7 +246,7 @@ class _Eta:
 
 
 def _parts(s: _Setup, opts: CampaignOptions, cell_bus, first: int, point, say, entry) -> int:  # noqa: ANN001
-    from cellrt.dryrun import _confirm
+    from cellrt.dryrun import OperatorConfirm
     from cellrt.sequence import PartInfo, SequenceRuntime, fake_coupon_loader, operator_coupon_loader
 
     plan, man, folder = s.plan, s.man, s.folder
@@ -309,7 +272,7 @@ def _parts(s: _Setup, opts: CampaignOptions, cell_bus, first: int, point, say, e
             cell_bus, plan.job.cell_id, say, eta, k == man.parts - 1,
             lambda bus, progress, _info=info, _e=e, _pt=resume_pt: SequenceRuntime(
                 plan, bus, _info, loader, progress=progress, job_id=_e.job_id, options=options, resume=_pt,
-                confirm=_confirm(_Accept(opts.accept_mismatch)), cell_file=cell_text),
+                confirm=OperatorConfirm(opts.accept_mismatch), cell_file=cell_text),
         )
         result = rt.result
         eta.done += len(starts)
@@ -355,11 +318,6 @@ def _run_part(cell_bus, cell_id: str, say, eta: _Eta, last: bool, make) -> tuple
             say("interrupted: arm stopped, closing the log")
         time.sleep(AT_END_S if interrupted or last else BETWEEN_PARTS_S)
     return rt, interrupted, starts
-
-
-@dataclass
-class _Accept:
-    accept_mismatch: bool
 
 
 def main(opts: CampaignOptions) -> int:

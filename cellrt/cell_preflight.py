@@ -1,5 +1,6 @@
 """What `cellrt run` checks of the cell before a job or a campaign moves anything: the plan fits the
-cell file, and every real driver is alive on the bus (or the first one that exited says why)."""
+cell file, and every real driver, started from the cell file, is alive on the bus (or the first one
+that exited says why)."""
 
 from __future__ import annotations
 
@@ -45,3 +46,17 @@ def _reason(group, child) -> str:  # noqa: ANN001
         if ": error: " in line:
             return line.split(": error: ", 1)[1]
     return group.tail(child, 3) or f"exited with {child.proc.returncode}"
+
+
+def start_drivers(group, cell_bus, cell_id: str, cell, cell_path: str, say) -> None:  # noqa: ANN001
+    """The real drivers (drivers/run.py), one process per device, from the cell file; back once every
+    one of them and the recorder is alive on the bus. Each connects to its device before it joins the
+    bus, within the cell file's deadlines."""
+    from cellrt import topics
+
+    for node in topics.DRIVERS:
+        group.start(node, ["-m", "drivers.run", node, *cell_bus.args(node), "--cell", str(cell_path), "--cell-id", cell_id])
+    say(f"preflight: connecting to the arm at {cell.arm.host}, the gripper at {cell.gripper_host}, the Vicon at {cell.vicon.host}")
+    connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
+                    cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
+    wait_for_drivers(group, cell_bus, cell_id, connect_s + 15.0)

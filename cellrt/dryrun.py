@@ -1,4 +1,5 @@
-"""A whole job on the fake cell: router, recorder and fake cell as processes, the runtime here.
+"""A whole job on the fake cell: router, recorder and fake cell as processes, the runtime here
+(the order around them is cellrt/orchestration.py's, the same as `cellrt run`'s).
 
 Everything the inputs can be checked for is checked before any process starts
 (plan, twin file, plant parameters, the MPC's feasibility), so bad input is
@@ -10,22 +11,27 @@ Ctrl-C and on any fault.
 from __future__ import annotations
 
 import logging
-import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellrt import jobfile, lifeline, logtarget, verdict
+from cellrt import lifeline, logtarget, verdict
 from cellrt import plan as planlib
-from cellrt.bus import Bus, BusConfig
-from cellrt.errors import BadInput, CellrtError
+from cellrt.errors import BadInput
 from cellrt.jobfile import operator_identity
-from cellrt.launch import ProcessGroup
+from cellrt.launch import Child, ProcessGroup
+from cellrt.orchestration import (
+    Launch,
+    drive,
+    job_processes,
+    log_size,
+    print_summary,
+    recorder_job_args,
+    wait_recorder,
+)
 from cellrt.progress import Display
 from cellrt.recorder import default_log_path, job_identity
-from cellrt.topics import DRIVERS
 
 log = logging.getLogger("cellrt.dryrun")
 
@@ -113,13 +119,6 @@ def prepare(opts: DryRunOptions) -> Prepared:
     return Prepared(plan, twin, twin_hash, fake, seed, point)
 
 
-def _size(path: Path) -> int:
-    try:
-        return path.stat().st_size
-    except OSError:
-        return 0
-
-
 def _plan_keys(conflicts: tuple[str, ...]) -> str:
     """The plan keys behind the MPC's conflicting constraint groups (h2, z(0) = 0, has no key)."""
     from cellrt import planning as mpc
@@ -137,7 +136,7 @@ def _plan_keys(conflicts: tuple[str, ...]) -> str:
 def dry_run(opts: DryRunOptions) -> int:
     code, result, log_path, wall = run_job(opts)
     if result is not None:
-        _summary(result, log_path, wall)
+        print_summary(result, log_path, wall)
     return code
 
 
@@ -148,9 +147,8 @@ def run_job(opts: DryRunOptions):
 
 
 def _run_job(opts: DryRunOptions):
-    from cellrt.launch import start_router
+    from cellrt.cellbus import CellBus
     from cellrt.runtime import Runtime
-    from fakes.cell import FakeCellConfig, start
 
     t_start = time.monotonic()
     prep = prepare(opts)
@@ -162,127 +160,59 @@ def _run_job(opts: DryRunOptions):
         job_id = point.job.job_id
         default_log = default_log_path(f"{plan.job.name}-resumed", str(point.log.parent))
     log_path = Path(opts.log) if opts.log else default_log
-    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, _size(plan.twin_path)),
+    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, log_size(plan.twin_path)),
                     "--log" if opts.log else "log")
     # The fake strip persists next to its log, like a real strip stays in the cell across a crash.
     strip = Path(point.options["strip_state"]) if point is not None and point.options.get("strip_state") else (
         log_path.with_name(log_path.name.removesuffix(".mcap") + ".strip.npz"))
     options = {"devices": opts.devices, "seed": prep.seed, "speed": opts.speed, "strip_state": str(strip)}
     cell_id = plan.job.cell_id
-    from cellrt.cellbus import CellBus
-
     cell_bus = CellBus.open(cell_id, opts.endpoint, opts.bus_config)
-    endpoint = cell_bus.connect_endpoint
     display = Display(opts.quiet, t0=t_start)
     say = display.say
-    child_logs = Path(tempfile.mkdtemp(prefix="cellrt-dry-run-"))
-    result = None
-    with cell_bus, ProcessGroup(child_logs) as group, jobfile.registered(
-            endpoint, cell_id, plan.job.name, kind="resume" if point is not None else "dry-run", log=str(log_path),
-            credentials_dir=_credentials_dir(cell_bus), bus_config=str(opts.bus_config) if opts.bus_config else None,
-    ) as entry:
-        try:
-            start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
-            recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
-                                          "--out", str(log_path), *recorder_job_args(plan, job_id))
-            cell_text = ""
-            if opts.devices == "protocol":
-                from fakes.protocol_cell import ProtocolCellConfig
-                from fakes.protocol_cell import start as start_protocol
 
-                pcell = start_protocol(group, ProtocolCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                                                 work_dir=child_logs, state_file=strip, job_id=job_id,
-                                                                 cell_bus=cell_bus))
-                cell_text = pcell.cell_file.read_text()
-            else:
-                start(group, FakeCellConfig(endpoint, cell_id, prep.plant, prep.seed, 0, opts.speed,
-                                            (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, job_id, cell_bus))
-            wait_recorder(group, recorder, cell_bus.config("launcher"), cell_id)
-            say(f"{opts.devices} cell up on {endpoint}; recording to {log_path}")
-            result = drive(
-                cell_bus.config("runtime"), cell_id, say,
-                lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
-                                    options=options, job_id=job_id, resume=point, confirm=_confirm(opts), cell_file=cell_text,
-                                    event=display.event, live=display.live, confirm_wait_s=opts.confirm_wait_s),
-                f", seed {prep.seed}", entry,
-            )
-        finally:
-            display.close()
-            stop_cell(group)
-    check_recorder(recorder, log_path, child_logs)
-    # The children's output is kept only to explain a failed recorder (above); left behind, one
-    # directory per job would pile up in the temp dir.
-    shutil.rmtree(child_logs, ignore_errors=True)
+    def devices(group: ProcessGroup, child_logs: Path, recorder: Child) -> str:
+        text = start_fakes(group, cell_bus, cell_id, opts.devices, prep.plant, prep.seed, 0, opts.speed,
+                           (plan.envelope.z_min_mm, plan.envelope.z_max_mm), strip, job_id, child_logs)
+        wait_recorder(group, recorder, cell_bus.config("launcher"), cell_id)
+        return text
+
+    launch = Launch(cell_bus, cell_id, plan.job.name, "resume" if point is not None else "dry-run", log_path, devices,
+                    recorder_job_args(plan, job_id), bus_file=opts.bus_config, temp_prefix="cellrt-dry-run-",
+                    before_stop=display.close)
+    with job_processes(launch) as cell:
+        say(f"{opts.devices} cell up on {cell_bus.connect_endpoint}; recording to {log_path}")
+        result = drive(
+            cell_bus.config("runtime"), cell_id, say,
+            lambda bus: Runtime(plan, prep.twin, bus, adapt=opts.adapt, twin_hash=prep.twin_hash, progress=say,
+                                options=options, job_id=job_id, resume=point, confirm=_confirm(opts),
+                                cell_file=cell.cell_text, event=display.event, live=display.live,
+                                confirm_wait_s=opts.confirm_wait_s),
+            f", seed {prep.seed}", cell.entry,
+        )
     wall = time.monotonic() - t_start
-    if result is None:
-        return 1, None, log_path, wall
     return verdict.exit_code(result.verdict, result.outcome), result, log_path, wall
 
 
-def recorder_job_args(plan: planlib.Plan, job_id: str) -> list[str]:
-    """What the recorder learns from its launcher, never from the bus: the job it records and the
-    twin file to attach (docs/security.md)."""
-    return ["--job-id", job_id, "--twin", str(plan.twin_path)]
+def start_fakes(group: ProcessGroup, cell_bus, cell_id: str, devices: str, plant: dict, seed: int, coupon: int,  # noqa: ANN001
+                speed: float, envelope_mm: tuple[float, float], strip: Path, job_id: str, work_dir: Path) -> str:
+    """The fake cell's devices: the fake backends, or (devices "protocol") the real drivers against the
+    protocol-level fakes; returns the cell file those drivers run from ("" for the fake backends)."""
+    endpoint = cell_bus.connect_endpoint
+    if devices == "protocol":
+        from fakes.protocol_cell import ProtocolCellConfig
+        from fakes.protocol_cell import start as start_protocol
+
+        pcell = start_protocol(group, ProtocolCellConfig(endpoint, cell_id, plant, seed, coupon, speed, work_dir=work_dir,
+                                                         state_file=strip, job_id=job_id, cell_bus=cell_bus))
+        return pcell.cell_file.read_text()
+    from fakes.cell import FakeCellConfig, start
+
+    start(group, FakeCellConfig(endpoint, cell_id, plant, seed, coupon, speed, envelope_mm, strip, job_id, cell_bus))
+    return ""
 
 
-def _credentials_dir(cell_bus) -> str | None:  # noqa: ANN001 - cellrt.cellbus.CellBus
-    """Where the cell's per-node credentials are (the operator's among them), for `cellrt ctl`."""
-    creds = getattr(cell_bus, "credentials", None)
-    return str(creds.dir) if creds is not None else None
-
-
-def drive(config: BusConfig, cell_id: str, say, make_runtime, detail: str = "", entry=None):
-    """Join the bus as the runtime, run the job; Ctrl-C still ends in a safe stop and a closed log."""
-
-    with Bus(config, cell_id, "runtime") as bus:
-        rt = make_runtime(bus)
-        if entry is not None:  # `cellrt ctl` finds the job by its id from here on
-            entry.update(job_id=rt.job_id)
-        say(f"job {rt.job_id}: {rt.plan.job.name}, adaptation {'on' if rt.adapt else 'off'}{detail}; "
-            f"tolerance {rt.plan.job.tolerance_mm:g} mm in at most {rt.plan.job.max_cycles} cycles")
-        try:
-            result = rt.run()
-        except KeyboardInterrupt:
-            result = rt.result
-            say("interrupted: arm stopped, closing the log")
-        time.sleep(0.3)  # let the last records reach the recorder
-    r = result
-    say(f"job {r.job_id}: {r.outcome}; " + verdict.describe(r.verdict, r.final_max_error_mm, r.tolerance_mm))
-    return result
-
-
-def wait_recorder(group: ProcessGroup, recorder, config: BusConfig, cell_id: str, timeout_s: float = 30.0) -> None:  # noqa: ANN001
-    """The recorder on the bus (it holds its token only once it records) before the runtime publishes
-    anything: the job's metadata comes first and must not go past a recorder still starting."""
-    deadline = time.monotonic() + timeout_s
-    with Bus(config, cell_id, "launcher") as bus:
-        while bus.wait_for({"recorder"}, 0.5):
-            if recorder.proc.poll() is not None:
-                raise CellrtError(f"the recorder exited ({recorder.proc.returncode}): {group.tail(recorder, 3)}")
-            if time.monotonic() > deadline:
-                raise CellrtError(f"the recorder did not come up within {timeout_s:.0f} s")
-
-
-def stop_cell(group: ProcessGroup) -> None:
-    """Stop a job's processes in order: the drivers first (they stop their devices while the devices
-    and the bus still answer), then the rest, then the recorder (it closes the log), the router last."""
-    group.stop(list(DRIVERS))
-    group.stop([c.name for c in group.children if c.name not in ("recorder", "router")])
-    group.stop(["recorder"], grace_s=20.0)
-    group.stop(["router"])
-
-
-def check_recorder(recorder, log_path: Path, child_logs: Path) -> None:
-    if recorder.proc.returncode not in (0, None):
-        part = log_path.with_name(log_path.name + ".part")
-        kept = part if part.exists() else log_path if log_path.exists() else None
-        # Point the operator at what was saved: `cellrt audit` reads a cut-off log up to its last chunk.
-        saved = f"the log so far is {kept}" if kept is not None else "no log was written"
-        raise CellrtError(f"the recorder failed (exit {recorder.proc.returncode}); {saved}, "
-                          f"the recorder's output is in {child_logs}")
-
-
-class _Confirm:
+class OperatorConfirm:
     """Ask the operator at a terminal; without one, only --accept-mismatch says yes. Who answered and
     how (`who`, `via`, `how`) goes into the job's log with the answer."""
 
@@ -308,21 +238,5 @@ class _Confirm:
         return yes
 
 
-def _confirm(opts: DryRunOptions) -> _Confirm:
-    return _Confirm(opts.accept_mismatch)
-
-
-def _summary(result, log_path: Path, wall_s: float) -> None:
-    out = sys.stdout
-    cycles = [c for c in result.cycles if c.index > 0]
-    out.write(f"job {result.job_id}: {result.outcome}" + (f" ({result.fault})" if result.fault else "") + "\n")
-    out.write("verdict: " + verdict.describe(result.verdict, result.final_max_error_mm, result.tolerance_mm) + "\n")
-    out.write(f"{'cycle':>5}  {'max |x - r| mm':>14}  {'RLS':>4}  {'solve ms':>8}\n")
-    for c in result.cycles:
-        out.write(f"{c.index:>5}  {c.max_error_mm:>14.2f}  {'yes' if c.rls_updated else '':>4}  {c.solve_ms:>8.2f}\n")
-    fin = result.final_max_error_mm
-    out.write(f"final max error: {fin:.2f} mm after {len(cycles)} cycles; wall {wall_s:.1f} s\n" if fin is not None else "")
-    times = ", ".join(f"{k} {v:.2f}s" for k, v in sorted(result.state_times_s.items(), key=lambda kv: -kv[1]) if v > 0.005)
-    out.write(f"time per state: {times}\n")
-    out.write(f"log: {log_path}\n")
-    out.flush()
+def _confirm(opts: DryRunOptions) -> OperatorConfirm:
+    return OperatorConfirm(opts.accept_mismatch)

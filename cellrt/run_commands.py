@@ -8,17 +8,16 @@ Order, so that bad input moves nothing and a missing device is one clear line:
    answers, a Vicon that sends no frames or not our subject) exits with the reason, and we report it
    naming the device (exit 1) without starting the job;
 4. the runtime runs the job; the children are stopped in order afterwards, also on Ctrl-C or a fault.
+The order is the dry run's (cellrt/orchestration.py); only the devices' processes differ.
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 
 from cellrt.cell_preflight import check_cell as _check_cell
-from cellrt.cell_preflight import wait_for_drivers as _wait_for_drivers
 
 
 def register(sub) -> None:
@@ -61,19 +60,11 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
 
 def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
          quiet: bool, bus_config: str | None = None, twin: str | None = None) -> int:
-    from cellrt import jobfile, logtarget, topics, verdict
+    from cellrt import logtarget, verdict
+    from cellrt.cell_preflight import start_drivers
     from cellrt.cellbus import CellBus
-    from cellrt.dryrun import (
-        DryRunOptions,
-        _size,
-        _summary,
-        check_recorder,
-        drive,
-        prepare,
-        recorder_job_args,
-        stop_cell,
-    )
-    from cellrt.launch import ProcessGroup, start_router
+    from cellrt.dryrun import DryRunOptions, prepare
+    from cellrt.orchestration import Launch, drive, job_processes, log_size, print_summary, recorder_job_args
     from cellrt.progress import Display
     from cellrt.recorder import job_identity
     from cellrt.runtime import Runtime
@@ -87,45 +78,27 @@ def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, en
     cell_id = plan.job.cell_id
     job_id, default_log = job_identity(plan.job.name, "logs")  # one clock reading: the log is named after the job
     log_path = Path(log) if log else default_log
-    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, _size(plan.twin_path)), "--log" if log else "log")
+    logtarget.check(log_path, logtarget.job_bytes(plan.job.max_cycles, log_size(plan.twin_path)), "--log" if log else "log")
     display = Display(quiet, t0=t_start)
     say = display.say
-    child_logs = Path(tempfile.mkdtemp(prefix="cellrt-run-"))
-    connect_s = max(cell.arm.connect_timeout_s, cell.gripper.connect_timeout_s,
-                    cell.vicon.connect_timeout_s + cell.vicon.frame_timeout_s)
-    result = None
     bus_file = bus_config or cell.bus_config
     joined = endpoint is not None and bus_file is None
     cell_bus = CellBus.join(cell_id, endpoint) if joined else CellBus.open(cell_id, endpoint, bus_file)
-    creds = getattr(cell_bus, "credentials", None)
-    with cell_bus, ProcessGroup(child_logs) as group, jobfile.registered(
-            cell_bus.connect_endpoint, cell_id, plan.job.name, kind="run", log=str(log_path),
-            credentials_dir=str(creds.dir) if creds is not None else None,
-            bus_config=str(bus_file) if bus_file else None) as entry:
-        try:
-            if not joined:
-                start_router(group, cell_bus.endpoint, cell_bus=cell_bus)
-            recorder = group.start_cellrt("recorder", "record", *cell_bus.args("recorder"), "--cell-id", cell_id,
-                                          "--out", str(log_path), *recorder_job_args(plan, job_id))
-            for node in topics.DRIVERS:
-                group.start(node, ["-m", "drivers.run", node, *cell_bus.args(node), "--cell", str(cell_path),
-                                   "--cell-id", cell_id])
-            say(f"preflight: connecting to the arm at {cell.arm.host}, the gripper at {cell.gripper_host}, "
-                f"the Vicon at {cell.vicon.host}")
-            _wait_for_drivers(group, cell_bus, cell_id, connect_s + 15.0)
-            say(f"devices connected; recording to {log_path}")
-            result = drive(
-                cell_bus.config("runtime"), cell_id, say,
-                lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say, job_id=job_id,
-                                    cell_file=cell.text, options={"devices": "cell", "cell_file": str(cell_path)},
-                                    event=display.event, live=display.live),
-                entry=entry,
-            )
-        finally:
-            display.close()
-            stop_cell(group)
-    check_recorder(recorder, log_path, child_logs)
-    if result is None:
-        return 1
-    _summary(result, log_path, time.monotonic() - t_start)
+
+    def devices(group, child_logs: Path, recorder) -> str:  # noqa: ANN001
+        start_drivers(group, cell_bus, cell_id, cell, cell_path, say)
+        return cell.text
+
+    launch = Launch(cell_bus, cell_id, plan.job.name, "run", log_path, devices, recorder_job_args(plan, job_id),
+                    bus_file=bus_file, with_router=not joined, temp_prefix="cellrt-run-", before_stop=display.close)
+    with job_processes(launch) as running:
+        say(f"devices connected; recording to {log_path}")
+        result = drive(
+            cell_bus.config("runtime"), cell_id, say,
+            lambda bus: Runtime(plan, prep.twin, bus, adapt=adapt, twin_hash=prep.twin_hash, progress=say, job_id=job_id,
+                                cell_file=running.cell_text, options={"devices": "cell", "cell_file": str(cell_path)},
+                                event=display.event, live=display.live),
+            entry=running.entry,
+        )
+    print_summary(result, log_path, time.monotonic() - t_start)
     return verdict.exit_code(result.verdict, result.outcome)

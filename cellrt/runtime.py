@@ -439,9 +439,7 @@ class Runtime(CycleModel):
         """Before any motion of a resumed job: home, re-grip, release, re-capture, and check the strip
         is where the log says it is (or where the interrupted toolpath must have put it)."""
         self.progress(f"resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
-        self.fire(Trigger.REHOME)
-        self._home_and_grip(then=Trigger.REGRIPPED)  # no pass: the strip goes straight to its release
-        self._release()
+        self._resync_motions()
         last = self.ctl.x
         assert last is not None
         full = point.executed == "full" and point.interrupted_prediction is not None and point.interrupted_toolpath is not None
@@ -618,6 +616,12 @@ class Runtime(CycleModel):
         """home -> grip, and the transition out of `grip` (a cycle's pass, or a re-sync's release)."""
         self._step(lambda: self.arm.home(timeout_s=self._device_timeout(State.HOME)), Trigger.HOMED)
         self._step(lambda: self.gripper.grip(END_BOTH, timeout_s=self._device_timeout(State.GRIP)), then)
+
+    def _resync_motions(self) -> None:
+        """A resumed job's motions before its re-capture: home, re-grip, release (no pass)."""
+        self.fire(Trigger.REHOME)
+        self._home_and_grip(then=Trigger.REGRIPPED)
+        self._release()
 
     def _release(self) -> None:
         self._step(lambda: self.gripper.release(END_FREE, timeout_s=self._device_timeout(State.RELEASE)),

@@ -173,9 +173,7 @@ class SequenceRuntime(Runtime):
         prediction: a toolpath that ran to its end (its return pass done) makes this capture its
         cycle's measurement; otherwise the strip must still be where the last record says."""
         self.progress(f"{self._label()}: resuming after cycle {point.cycle} (the interrupted toolpath ran: {point.executed})")
-        self.fire(Trigger.REHOME)
-        self._home_and_grip(then=Trigger.REGRIPPED)  # no pass: the strip goes straight to its release
-        self._release()
+        self._resync_motions()
         last = self.ctl.x
         assert last is not None
         tp = point.interrupted_toolpath

@@ -1,7 +1,7 @@
 """What every injected fault must leave behind, checked from the job's log (or the probe's view of the bus).
 
 The harness itself (start a dry run, watch its transitions, send the signal,
-stop everything) lives in cellrt/benchmarks/faults.py, shared with `cellrt bench`.
+stop everything) lives in cellrt/benchmarks/fault_harness.py, shared with `cellrt bench`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ STOP_AFTER_FAULT_MS = 500.0  # the arm's stop command follows the fault at once 
 
 # Where a fault raised in `state` may be recorded: a short state (tens of ms at --speed 10) can end
 # before even a 5 ms detection, and a hang is seen only a lease later, a few states on.
-NEXT = {"home": "grip", "grip": "stream", "stream": "return", "return": "release", "release": "capture",
-        "capture": "update", "update": "plan", "plan": "home"}
+_CYCLE = machine.CYCLE_STATES
+NEXT = {s.value: _CYCLE[(i + 1) % len(_CYCLE)].value for i, s in enumerate(_CYCLE)}
 
 
 def finished_cycles(source: str, cycle: int) -> int:

@@ -10,7 +10,10 @@ CRC and, when the file was closed, the data section's CRC (which also covers the
 metadata records, which have no CRC of their own) are checked. A chunk or an
 attachment that fails is reported with its file offset (and the chunk's time
 range) and none of its records are used: a damaged chunk never counts as whole,
-nor does the message it would have carried.
+nor does the message it would have carried. A chunk's CRC covers its records only,
+not its own header; so the header is checked against what it describes (the
+uncompressed size, the first and last message times), and a header that
+disagrees makes the chunk damaged too, named like a CRC failure.
 
 Nothing read from a log is executed: payloads are JSON decoded into typed
 messages (cellrt.messages) or left as bytes.
@@ -40,7 +43,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
 from cellrt.errors import BadInput
 
@@ -295,13 +298,52 @@ def _name(opcode: int) -> str:
         return f"record {opcode:#04x}"
 
 
+class _BadChunkHeader(Exception):
+    """A chunk whose records are whole (CRC) but whose header says something else about them."""
+
+    def __init__(self, detail: str, start_ns: int, end_ns: int) -> None:
+        super().__init__(detail)
+        self.start_ns, self.end_ns = start_ns, end_ns
+
+
+def _chunk_records(chunk: Chunk, validate: bool) -> list[Channel | Message | Schema]:
+    """The chunk's records; with `validate`, its CRC checked and its header held to its records
+    (the CRC does not cover the header: a flipped time or size would pass it)."""
+    stream, length = get_chunk_data_stream(chunk, validate_crc=validate)
+    records: list[Channel | Message | Schema] = []
+    while stream.count < length:
+        opcode, rlen = stream.read1(), stream.read8()
+        if opcode == Opcode.CHANNEL:
+            records.append(Channel.read(stream))
+        elif opcode == Opcode.MESSAGE:
+            records.append(Message.read(stream, rlen))
+        elif opcode == Opcode.SCHEMA:
+            records.append(Schema.read(stream))
+        else:  # a record kind this reader does not use
+            stream.read(rlen)
+    if not validate:
+        return records
+    times = [r.log_time for r in records if isinstance(r, Message)]
+    first, last = (min(times), max(times)) if times else (chunk.message_start_time, chunk.message_end_time)
+    if length != chunk.uncompressed_size:
+        raise _BadChunkHeader(f"its header says {chunk.uncompressed_size} bytes uncompressed, it holds {length}",
+                              first, last)
+    if times and (chunk.message_start_time, chunk.message_end_time) != (first, last):
+        raise _BadChunkHeader(f"its header's time range [{chunk.message_start_time}, {chunk.message_end_time}] "
+                              f"is not its messages' [{first}, {last}]", first, last)
+    return records
+
+
 def _record(st: LogState, offset: int, opcode: int, body: bytes) -> Iterator[LogMessage]:
     if opcode == Opcode.CHUNK:
         chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
         try:
-            records = breakup_chunk(chunk, validate_crc=st.validate_crcs)
+            records = _chunk_records(chunk, st.validate_crcs)
         except CRCValidationError as e:
             st.crc_failures.append(CrcFailure("Chunk", offset, str(e), chunk.message_start_time, chunk.message_end_time))
+            return
+        except _BadChunkHeader as e:
+            st.crc_failures.append(CrcFailure("Chunk", offset, str(e), e.start_ns, e.end_ns))
             return
         except Exception as e:  # zstd refuses damaged compressed data before any CRC is computed
             st.crc_failures.append(CrcFailure("Chunk", offset, f"does not decompress: {type(e).__name__}: {e}",

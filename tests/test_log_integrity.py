@@ -76,6 +76,23 @@ def test_every_single_bit_flip_in_the_data_section_is_found(log, tmp_path):
     assert changed > 0
 
 
+def test_a_flip_in_a_chunk_header_names_that_chunk(log, tmp_path):
+    """The chunk's CRC covers its records, not its header: a flipped start or end time or a flipped
+    uncompressed size still names the chunk (its offset and its messages' time range)."""
+    recs = layout(log)
+    chunks = [(off, n) for off, op, n in recs if op == Opcode.CHUNK]
+    off, _ = chunks[len(chunks) // 2]
+    # Header fields after the record's opcode and length (9 bytes): start (8), end (8), size (8).
+    for field, first in (("start", 9), ("end", 17), ("uncompressed size", 25)):
+        for bit in (0, 13, 40):
+            pos = off + first + bit // 8
+            bad = damaged(log, tmp_path / "flip.mcap", lambda d, pos=pos, bit=bit: d.__setitem__(pos, d[pos] ^ (1 << bit % 8)))
+            s, _ = audit.audit(bad)
+            assert not s["integrity_ok"] and not s["complete"], (field, bit)
+            fails = [f for f in s["crc_failures"] if f["record"] == "Chunk"]
+            assert fails and fails[0]["offset"] == off and fails[0]["start_ns"] <= fails[0]["end_ns"], (field, bit, s["problems"])
+
+
 def test_zeroed_chunks_and_a_zeroed_twin_are_found(log, tmp_path, capsys):
     recs = layout(log)
     chunk_off, chunk_len = max(((off, n) for off, op, n in recs if op == Opcode.CHUNK), key=lambda r: r[1])
@@ -154,7 +171,9 @@ def test_a_log_that_tells_another_story_than_one_jobs_runtime_fails(log, tmp_pat
             return msgspec.json.encode(d)
         return edit
 
-    for changes, expect in (({"cycles": 4}, "counts 4 cycles"), ({"outcome": "aborted"}, "machine ended in 'done'"),
+    ran = next(m.decode(x.data, m.JobEnd) for x in iter_log(log) if x.type_name == "JobEnd").cycles
+    wrong = ran - 1  # a count the cycle records do not support, whatever the job's length
+    for changes, expect in (({"cycles": wrong}, f"counts {wrong} cycles"), ({"outcome": "aborted"}, "machine ended in 'done'"),
                             ({"final_max_error_mm": 0.01}, "final error")):
         s, _ = audit.audit(_copy_with(log, tmp_path / "x.mcap", edit=end_edit(**changes)))
         assert any(expect in p for p in s["problems"]), (changes, s["problems"])

@@ -36,6 +36,9 @@ def register(sub) -> None:
     p.add_argument(
         "--seed", type=int, default=None, metavar="N", help="overrides the config's seed (split and weights)"
     )
+    p.add_argument("--reproducible", action="store_true",
+                   help="leave the creation time and the training's timings out of the header: the same data, "
+                   "config and software give the same file, bit for bit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler="cellrt.twin_commands:train_main")
 
@@ -108,8 +111,9 @@ def train_main(args) -> int:
         run = train.train(data, cfg, args.replicates, on_epoch)
         for t in tasks.values():
             progress.update(t, completed=cfg.epochs)
+    header = train.reproducible(run.header) if args.reproducible else run.header
     try:
-        digest = twinfile.save(out, run.saved.twin, run.header, run.extras)
+        digest = twinfile.save(out, run.saved.twin, header, run.extras)
     except OSError as e:
         raise BadInput(str(out), f"cannot write the twin file ({e.strerror or e})") from None
     print_report(run, args.out, digest)
@@ -202,7 +206,7 @@ def show_dict(path: str) -> dict[str, Any]:
         format=h.get("format"),
         format_version=h.get("version"),
         software_version=h.get("software_version"),
-        created_utc=h.get("created_utc"),
+        created_utc=h.get("created_utc") or ("reproducible build" if h.get("reproducible") else "unknown"),
         data_hash=h.get("data_hash"),
         data=h.get("data"),
         arch=h.get("arch"),

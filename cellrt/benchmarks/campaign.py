@@ -3,7 +3,8 @@
 
 Figures:
 - doe_80x6_wall_s: `cellrt dry-run plans/doe.toml` at full speed (motions take no time), 80 parts x 6
-  cycles, process start-up, the per-part logs, the manifest and the closing audit included
+  cycles, process start-up, the per-part logs and the manifest included (not the audit: `cellrt audit
+  FOLDER` reads every log on its own)
   (target <= 300 s);
 - per_cycle_overhead_ms: the median, over the parts, of each part's median time from one open-loop
   cycle's `plan` to the next: with motions that take no time this is all runtime, bus, driver and

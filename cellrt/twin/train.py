@@ -30,7 +30,7 @@ import json
 import math
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -288,6 +288,16 @@ class TrainRun:
     header: dict[str, Any]
     extras: dict[str, np.ndarray]
     wall_s: float
+
+
+def reproducible(header: Mapping[str, Any]) -> dict[str, Any]:
+    """The header without what depends on the machine and the moment (creation time, the training's
+    wall-clock figures): what is left depends only on the data, the config and the software, so the
+    same training gives the same file (`cellrt train --reproducible`)."""
+    head = {k: v for k, v in header.items() if k != "created_utc"}
+    head["training"] = {k: v for k, v in header.get("training", {}).items() if not k.endswith(("_s", "_ms"))}
+    head["reproducible"] = True
+    return head
 
 
 def summary(values: list[float]) -> dict[str, float]:

@@ -108,20 +108,30 @@ def save(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(
-                f,
-                **arrays,
-                **{
-                    _HEADER: np.frombuffer(head_bytes, dtype=np.uint8),
-                    _HASH: np.frombuffer(digest.encode(), dtype=np.uint8),
-                },
-            )
+            _write_npz(f, {**arrays, _HEADER: np.frombuffer(head_bytes, dtype=np.uint8),
+                           _HASH: np.frombuffer(digest.encode(), dtype=np.uint8)})
         os.chmod(tmp, 0o644)  # mkstemp makes 0600; the runtime may run as another user
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return digest
+
+
+# Every member's zip timestamp (the earliest a zip can hold): np.savez stamps the time of writing,
+# so two trainings of the same twin would differ in those bytes alone. The header says when it was made.
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def _write_npz(f: Any, members: Mapping[str, np.ndarray]) -> None:
+    """What np.savez writes (one stored `.npy` per array, in order), with fixed member timestamps:
+    the same twin is the same bytes."""
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in members.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
+            info.external_attr = 0o644 << 16
+            with zf.open(info, "w", force_zip64=True) as out:
+                np.lib.format.write_array(out, np.asanyarray(arr), allow_pickle=False)
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:

@@ -173,3 +173,34 @@ def test_train_show_export(tmp_path, capsys) -> None:
     assert cli.main(["twin", "export", str(out), "--npz", str(plain)]) == 0
     with np.load(plain, allow_pickle=False) as z:
         assert {"A", "B", "pca_modes", "pca_mean", "cheb_basis", "enc_w0"} <= set(z.files)
+
+
+def test_reproducible_training_gives_the_same_file(tmp_path, capsys) -> None:
+    """`--reproducible`: two trainings on the same data and config are the same bytes (the header
+    has no creation time and no timings; the zip members carry no time of writing). Without it the
+    header says when and how fast."""
+    import hashlib
+
+    from cellrt.twin import twinfile
+
+    d = dataset.synthetic(16, 6, seed=4)
+    data = str(tmp_path / "d.npz")
+    dataset.save_npz(data, d)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY | {"epochs": 6, "val_parts": 4}))
+    digests = []
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.twin.npz"
+        assert cli.main(["train", data, "--out", str(out), "--config", str(cfg), "--quiet", "--reproducible"]) == 0
+        digests.append(hashlib.sha256(out.read_bytes()).hexdigest())
+        head = twinfile.load(out).header
+        assert "created_utc" not in head and head["reproducible"] is True
+        assert not any(k.endswith(("_s", "_ms")) for k in head["training"]) and head["training"]["epochs_run"] >= 1
+    assert digests[0] == digests[1]
+    plain = tmp_path / "timed.twin.npz"
+    assert cli.main(["train", data, "--out", str(plain), "--config", str(cfg), "--quiet"]) == 0
+    head = twinfile.load(plain).header
+    assert head["created_utc"] and head["training"]["total_s"] > 0
+    capsys.readouterr()
+    assert cli.main(["twin", "show", str(tmp_path / "a.twin.npz")]) == 0
+    assert "reproducible build" in capsys.readouterr().out

@@ -352,8 +352,6 @@ def test_the_arms_wider_limits_do_not_widen_a_jobs_envelope(tmp_path):
     """The cell file's arm admits the DOE's upward paths (+29 mm); a forming job's envelope is far
     tighter, and a planned toolpath above it, though the arm could reach it, never runs: the job
     faults in `plan`, before any pass."""
-    import dataclasses
-
     from cellrt import topics
     from cellrt.dryrun import DryRunOptions, prepare
     from cellrt.runtime import Runtime
@@ -375,15 +373,8 @@ def test_the_arms_wider_limits_do_not_widen_a_jobs_envelope(tmp_path):
     with InProcessCell(prep.plan.job.cell_id, prep.plant, prep.seed, (arm.z_min_mm, arm.z_max_mm),
                        tmp_path / "job.mcap") as cell:
         rt = Runtime(prep.plan, prep.twin, cell.bus(topics.RUNTIME), twin_hash=prep.twin_hash)
-        solve = rt.ctl.mpc.solve
-
-        def upward(*a, **kw):
-            res = solve(*a, **kw)
-            coeffs = np.array(res.coeffs_mm, dtype=float)
-            coeffs[0] = up
-            return dataclasses.replace(res, coeffs_mm=coeffs)
-
-        rt.ctl.mpc.solve = upward
+        # Whatever the planner solved, the move to run is the upward path.
+        rt.ctl.applied_move = lambda planned, prev: (up, up)
         result = rt.run()
     assert result.outcome == "faulted" and "leaves the envelope" in result.fault, result.fault
     assert not [h for h in cell.nodes[topics.ARM].stats.history if h[0] == "run_toolpath"]

@@ -167,7 +167,7 @@ def test_a_bad_twin_on_the_command_line_is_bad_input(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path):
+def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path, monkeypatch):
     """The operator path (as on the cell): each coupon is confirmed with `cellrt ctl confirm`. Nobody
     swaps the coupon here, so part 2 finds part 1's formed strip: refused, nothing moves."""
     from cellrt import authority
@@ -175,6 +175,11 @@ def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path):
 
     folder = tmp_path / "op"
     ep = procs.endpoint()
+    # A runtime directory of this test's own (the children inherit it): `cellrt ctl` finds this
+    # campaign there and no other job.
+    xdg = tmp_path / "xdg"
+    xdg.mkdir(mode=0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
     p = procs.cellrt("dry-run", str(DOE), "--parts", "2", "--out", str(folder), "--campaign-id", "op",
                      "--operator-coupons", "--bus", ep)
     confirmed = 0
@@ -189,8 +194,12 @@ def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path):
             assert launcher is not None
             with Bus(BusConfig.from_file(launcher), "cell1", "launcher") as bus:
                 assert not bus.wait_for({"runtime"}, 10)
-            c = cellrt("ctl", "confirm", "--bus", ep)
+            # The first coupon by the bus's address, the second as an operator would: no flags, the
+            # running campaign found in the runtime directory, the confirm sent to its current part.
+            flags = ("--bus", ep) if confirmed == 0 else ()
+            c = cellrt("ctl", "confirm", *flags)
             assert c.returncode == 0, c.stderr
+            assert confirmed == 0 or "op-part001" in c.stderr, c.stderr
             confirmed += 1
         if not line and p.poll() is not None:
             break
@@ -202,6 +211,9 @@ def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path):
     assert [e["outcome"] for e in man["entries"]] == ["done", "refused"], man["entries"]
     assert "is not flat" in man["entries"][1]["detail"]
     msgs, _ = by_type(folder / "op-part001.mcap")
+    # Who confirmed the coupon, and how, is in the part's log.
+    events = [e for _, e in msgs["OperatorEvent"]]
+    assert [(e["action"], e["outcome"], e["via"]) for e in events] == [("confirm", "accepted", "ctl")], events
     actions = [c["action"] for topic, c in msgs["Command"] if topic.endswith("/runtime/command")]
     assert "home" not in actions and "run_toolpath" not in actions and "grip" not in actions, actions
     states = [t["dest"] for _, t in msgs["StateTransition"]]

@@ -27,7 +27,7 @@ def test_the_shipped_cell_file_loads():
         ('host = "192.0.2.10"', "", "arm", "missing required field `host`"),
         ("frequency_hz = 500.0", "frequency_hz = 5000.0", "arm.frequency_hz", "<= 500"),
         ("servo_gain = 300.0", 'servo_gain = "high"', "arm.servo_gain", "Expected `float`"),
-        ("z_min_mm = -60.0", "z_min_mm = 30.0", "arm.z_min_mm", "must be below"),
+        ("z_min_mm = -60.0", "z_min_mm = 40.0", "arm.z_min_mm", "must be below"),
         ("y_axis = [0.0, 1.0, 0.0]", "y_axis = [0.0, 2.0, 0.0]", "arm.toolpath_frame.y_axis", "unit vector"),
         ("z_axis = [0.0, 0.0, 1.0]", "z_axis = [0.0, 1.0, 0.0]", "arm.toolpath_frame", "orthogonal"),
         ("home_pose = [0.40, -0.20, 0.30", "home_pose = [400.0, -200.0, 300.0", "arm.home_pose", "metres, not mm"),

@@ -157,7 +157,7 @@ def round_trips(n: int = 1000, load: int = 2, node: str = "gripper", timeout_s: 
 def run(report) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="cellrt-bench-soak-") as d:
         res = soak_jobs(20, Path(d), report=report)
-    bad = [c for c in res.codes if c not in (0, 1)]
+    bad = [c for c in res.codes if c not in (0, 3)]  # each job runs to its end (met or not), none faults
     if bad:
         raise RuntimeError(f"soak: dry runs exited {bad}")
     figures: dict[str, float] = dict(res.figures)

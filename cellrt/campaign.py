@@ -148,7 +148,7 @@ def logs_of(folder: Path, e: PartEntry) -> list[str]:
 
 
 def part_logs(folder: Path, job_id: str) -> list[str]:
-    """The logs the recorder opened for a job in the folder (cellrt.recorder.fresh_log_path's names)."""
+    """The logs the recorder opened for a job in the folder (cellrt.logs.recorder.fresh_log_path's names)."""
     names = set()
     for p in folder.iterdir():
         n = p.name.removesuffix(".part")
@@ -162,7 +162,7 @@ def part_logs(folder: Path, job_id: str) -> list[str]:
 
 def dataset(folder: str | Path):
     """The `done` parts of a campaign as one training set, in part order (cellrt.twin.dataset)."""
-    from cellrt.training_set import dataset_from_parts, part_from_logs
+    from cellrt.logs.training_set import dataset_from_parts, part_from_logs
 
     folder = Path(folder)
     man = read_manifest(folder)
@@ -182,7 +182,7 @@ def dataset(folder: str | Path):
 
 def summary(folder: str | Path) -> dict[str, Any]:
     """Parts done, refused, faulted, interrupted and never started; each log checked by `cellrt audit`."""
-    from cellrt import audit
+    from cellrt.logs import audit
 
     folder = Path(folder)
     man = read_manifest(folder)

@@ -93,7 +93,7 @@ def _prepare(opts: CampaignOptions) -> _Setup:
             where = "--seed" if opts.seed is not None else f"{plan.path}: fake.seed"
             raise BadInput(where, f"expected an integer >= 0, got {seed!r}")
         cid = opts.campaign_id or cp.new_campaign_id(plan.job.name)
-        from cellrt.recorder import JOB_LOG_NAME
+        from cellrt.logs.recorder import JOB_LOG_NAME
 
         if not JOB_LOG_NAME.match(cid) or len(cid) > 100:
             raise BadInput("--campaign-id", f"{cid!r} must be a plain name (letters, digits, _ . -; at most 100)")
@@ -126,8 +126,8 @@ def _next_part(man: cp.Manifest) -> int:
 def run_campaign(opts: CampaignOptions) -> tuple[int, cp.Manifest, Path]:
     from cellrt.cell_preflight import start_drivers
     from cellrt.dryrun import start_fakes
+    from cellrt.logs.recorder import fresh_log_path
     from cellrt.orchestration import Launch, job_processes, wait_recorder
-    from cellrt.recorder import fresh_log_path
 
     t0 = time.monotonic()
     s = _prepare(opts)
@@ -181,12 +181,12 @@ def run_campaign(opts: CampaignOptions) -> tuple[int, cp.Manifest, Path]:
 
 
 def _cell_bus(opts: CampaignOptions, s: _Setup, cell_id: str):  # noqa: ANN202 - (CellBus, joined, bus file)
-    """How every process of the campaign joins the bus (cellrt.cellbus.CellBus), as `cellrt run` and
+    """How every process of the campaign joins the bus (cellrt.bus.cellbus.CellBus), as `cellrt run` and
     `cellrt dry-run` do it: on the cell, its cell file's bus config, or the running router that
     --bus names; on the fake cell, a bus of its own with fresh credentials, on which the runtime
-    may also ask the fake world for a fresh coupon (cellrt.authority.fake_campaign_roles)."""
-    from cellrt.authority import fake_campaign_roles
-    from cellrt.cellbus import CellBus
+    may also ask the fake world for a fresh coupon (cellrt.bus.authority.fake_campaign_roles)."""
+    from cellrt.bus.authority import fake_campaign_roles
+    from cellrt.bus.cellbus import CellBus
 
     if s.cell is not None:
         bus_file = opts.bus_config or s.cell.bus_config
@@ -300,7 +300,7 @@ def _parts(s: _Setup, opts: CampaignOptions, cell_bus, first: int, point, say, e
 def _run_part(cell_bus, cell_id: str, say, eta: _Eta, last: bool, make) -> tuple[Any, bool, list[float]]:  # noqa: ANN001
     """One part on its own bus session, as the runtime: (the runtime, whether Ctrl-C interrupted it,
     cycle start times)."""
-    from cellrt.bus import Bus
+    from cellrt.bus.session import Bus
 
     starts: list[float] = []
 

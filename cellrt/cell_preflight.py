@@ -20,9 +20,9 @@ def check_cell(plan, cell) -> None:  # noqa: ANN001 - cellrt.plan.Plan, drivers.
 
 def wait_for_drivers(group, cell_bus, cell_id: str, timeout_s: float) -> None:  # noqa: ANN001
     """Every driver alive on the bus, or the first one that exited, with its own reason. `cell_bus`
-    (cellrt.cellbus.CellBus) gives the launcher's own credentials: the bus admits no anonymous client."""
+    (cellrt.bus.cellbus.CellBus) gives the launcher's own credentials: the bus admits no anonymous client."""
     from cellrt import topics
-    from cellrt.bus import Bus
+    from cellrt.bus.session import Bus
 
     with Bus(cell_bus.config("launcher"), cell_id, "launcher") as bus:
         deadline = time.monotonic() + timeout_s

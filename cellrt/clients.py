@@ -17,7 +17,7 @@ import msgspec
 from cellrt import contracts as c
 from cellrt import messages as m
 from cellrt import topics
-from cellrt.bus import Bus
+from cellrt.bus.session import Bus
 from cellrt.errors import BadInput, BusError, JobFault
 
 

@@ -16,11 +16,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellrt import lifeline, logtarget, verdict
 from cellrt import plan as planlib
+from cellrt import verdict
+from cellrt.bus import lifeline
 from cellrt.errors import BadInput
 from cellrt.jobfile import operator_identity
 from cellrt.launch import Child, ProcessGroup
+from cellrt.logs import logtarget
+from cellrt.logs.recorder import default_log_path, job_identity
 from cellrt.orchestration import (
     Launch,
     drive,
@@ -31,7 +34,6 @@ from cellrt.orchestration import (
     wait_recorder,
 )
 from cellrt.progress import Display
-from cellrt.recorder import default_log_path, job_identity
 
 log = logging.getLogger("cellrt.dryrun")
 
@@ -147,7 +149,7 @@ def run_job(opts: DryRunOptions):
 
 
 def _run_job(opts: DryRunOptions):
-    from cellrt.cellbus import CellBus
+    from cellrt.bus.cellbus import CellBus
     from cellrt.runtime import Runtime
 
     t_start = time.monotonic()

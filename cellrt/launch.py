@@ -3,7 +3,7 @@
 Children run in their own process groups so a Ctrl-C in the terminal reaches
 the runtime first: it stops the arm and closes the log in order, then stops the
 children. Stopping a child is ordered and polite first: its lifeline (stdin, a
-pipe: cellrt/lifeline.py) is closed, which ends its main loop as SIGTERM would
+pipe: cellrt/bus/lifeline.py) is closed, which ends its main loop as SIGTERM would
 (a driver stops its device and disconnects, the recorder closes its log), and
 only a child that has not ended within its deadline gets SIGTERM, then SIGKILL.
 Signals go to the child process itself: what a child starts in a session of its
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cellrt import lifeline
+from cellrt.bus import lifeline
 from cellrt.errors import CellrtError
 
 log = logging.getLogger("cellrt.launch")
@@ -169,7 +169,7 @@ def _stop_all() -> None:
 
 def start_router(group: ProcessGroup, endpoint: str, timeout_s: float = 30.0, cell_bus: Any = None) -> None:
     """Start the cell's bus router (`cellrt router`) in `group` and wait until it listens; with a
-    `cellrt.cellbus.CellBus`, as its config says (credentials and rules, or the cell file)."""
+    `cellrt.bus.cellbus.CellBus`, as its config says (credentials and rules, or the cell file)."""
     group.start_cellrt("router", "router", *(cell_bus.args("router") if cell_bus is not None else ["--bus", endpoint]))
     if wait_listening(*endpoint_address(endpoint), timeout_s, gone=lambda: bool(group.dead()), poll_s=0.05):
         return

@@ -2,7 +2,7 @@
 
 Every bus sample goes to a Foxglove WebSocket channel with the log's topic and schema (so one
 layout, docs/foxglove-layout.json, works on the live bridge and on a log file alike), plus the
-Foxglove extras of cellrt/foxglove.py (the strip in 3D against its target, a readable log).
+Foxglove extras of cellrt/logs/foxglove.py (the strip in 3D against its target, a readable log).
 
 With `--operator` the bridge also joins the bus as the operator (with the operator's credentials:
 only a bridge that holds the operator's role can ask anything of the job) and offers
@@ -28,7 +28,7 @@ from msgspec import Meta
 from cellrt import messages as m
 from cellrt import topics
 from cellrt.errors import BadInput, CellrtError
-from cellrt.foxglove import ChannelSpec, FoxgloveMapper, channel_spec
+from cellrt.logs.foxglove import ChannelSpec, FoxgloveMapper, channel_spec
 
 if TYPE_CHECKING:
     import argparse
@@ -152,8 +152,8 @@ def live(args: argparse.Namespace) -> int:
         import foxglove
     except ImportError:
         raise CellrtError("needs foxglove-sdk, which is not installed: pip install 'cellrt[live]'") from None
-    from cellrt.bus import Bus, terminate_on_signals
-    from cellrt.bus_commands import bus_config
+    from cellrt.bus.session import Bus, terminate_on_signals
+    from cellrt.cli.bus_commands import bus_config
 
     if not 0 <= args.port <= 65535:
         raise BadInput("--port", f"{args.port} is not a port number")

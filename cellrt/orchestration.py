@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from cellrt import jobfile, verdict
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import CellrtError
 from cellrt.launch import Child, ProcessGroup, start_router
 from cellrt.topics import DRIVERS
@@ -37,7 +37,7 @@ StartDevices = Callable[[ProcessGroup, Path, Child], str]
 class Launch:
     """What one launcher's job is: its bus, its log and its devices."""
 
-    cell_bus: Any  # cellrt.cellbus.CellBus
+    cell_bus: Any  # cellrt.bus.cellbus.CellBus
     cell_id: str
     name: str  # the job's (or campaign's) name, for the job file
     kind: str  # the job file's kind: dry-run, resume, run, campaign

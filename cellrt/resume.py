@@ -27,7 +27,7 @@ import numpy as np
 
 from cellrt import messages as m
 from cellrt.errors import BadInput
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 from cellrt.machine import State
 
 # The states of a cycle after which the toolpath has run completely.
@@ -60,7 +60,7 @@ class ResumePoint:
 
 def check_integrity(path: str | Path) -> None:
     """BadInput (exit 2) naming the first problem when the log fails the audit's checks."""
-    from cellrt import audit
+    from cellrt.logs import audit
 
     summary, _ = audit.audit(path)
     problems = [p for p in summary["problems"] if p != audit.NO_JOB_END]

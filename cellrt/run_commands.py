@@ -31,14 +31,14 @@ def register(sub) -> None:
     p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.add_argument("--twin", metavar="FILE", help="use this twin file instead of the plan's (checked the same way)")
-    from cellrt.job_commands import add_campaign_args
+    from cellrt.cli.job_commands import add_campaign_args
 
     add_campaign_args(p)
     p.set_defaults(handler="cellrt.run_commands:run_main")
 
 
 def run_main(args: argparse.Namespace) -> int:
-    from cellrt.job_commands import campaign_options
+    from cellrt.cli.job_commands import campaign_options
 
     opts = campaign_options(args, args.plan)
     if opts is not None:  # a sequence plan: the campaign on the cell, the operator loads each coupon
@@ -52,7 +52,7 @@ def run_main(args: argparse.Namespace) -> int:
 
 def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | None = None, endpoint: str | None = None,
         quiet: bool = False, bus_config: str | None = None, twin: str | None = None) -> int:
-    from cellrt import lifeline
+    from cellrt.bus import lifeline
 
     with lifeline.interrupt_on_signals():  # SIGTERM/SIGHUP from a service manager: as Ctrl-C
         return _run(plan_path, cell_path, log, adapt, endpoint, quiet, bus_config, twin)
@@ -60,13 +60,14 @@ def run(plan_path: str, cell_path: str, log: str | None = None, adapt: bool | No
 
 def _run(plan_path: str, cell_path: str, log: str | None, adapt: bool | None, endpoint: str | None,
          quiet: bool, bus_config: str | None = None, twin: str | None = None) -> int:
-    from cellrt import logtarget, verdict
+    from cellrt import verdict
+    from cellrt.bus.cellbus import CellBus
     from cellrt.cell_preflight import start_drivers
-    from cellrt.cellbus import CellBus
     from cellrt.dryrun import DryRunOptions, prepare
+    from cellrt.logs import logtarget
+    from cellrt.logs.recorder import job_identity
     from cellrt.orchestration import Launch, drive, job_processes, log_size, print_summary, recorder_job_args
     from cellrt.progress import Display
-    from cellrt.recorder import job_identity
     from cellrt.runtime import Runtime
     from drivers import cellfile
 

@@ -31,18 +31,19 @@ from typing import Any
 
 import numpy as np
 
-from cellrt import __version__, cpu_latency, geometry, topics, verdict
+from cellrt import __version__, geometry, topics, verdict
 from cellrt import messages as m
-from cellrt.bus import Bus, LivenessWatch
+from cellrt.bus import cpu_latency
+from cellrt.bus.session import Bus, LivenessWatch
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
 from cellrt.contracts import END_BOTH, END_FREE, PASS_FORWARD, PASS_RETURN
 from cellrt.cycle.controller import FormingController, Restored, toolpath_message
 from cellrt.errors import BadInput, CellrtError, JobFault
+from cellrt.logs.recorder_watch import RecorderWatch
 from cellrt.machine import TERMINAL, CycleModel, State, Trigger, build
 from cellrt.plan import Plan
 from cellrt.planning import MpcError
 from cellrt.progress import PassWatch, operator_line
-from cellrt.recorder_watch import RecorderWatch
 from cellrt.resume import ResumePoint
 from cellrt.safety import toolpath_problem
 from cellrt.twin import chebyshev
@@ -388,7 +389,7 @@ class Runtime(CycleModel):
                 twin_hash=self.twin_hash,
                 twin_path=str(self.plan.twin_path.resolve()) if self.plan.job.twin else "",
                 adapt=self.adapt,
-                # Whether this host kept its CPUs awake for the bus (cellrt/cpu_latency.py): a
+                # Whether this host kept its CPUs awake for the bus (cellrt/bus/cpu_latency.py): a
                 # slow command round trip in the log is explained by it.
                 options=dict(self.options, cpu_wake_latency_us=_wake_request()),
                 resumed_from=str(self.resume_point.log) if self.resume_point is not None else "",
@@ -596,7 +597,7 @@ class Runtime(CycleModel):
         self._plan_ms = (time.perf_counter() - t0) * 1e3
 
     def _log_written(self, through_ns: int, before: str) -> None:
-        """No motion without a working log (cellrt/recorder_watch.py)."""
+        """No motion without a working log (cellrt/logs/recorder_watch.py)."""
         if self._recorder is not None:
             self._recorder.require(through_ns, before)
         self._check()

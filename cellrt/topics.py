@@ -27,7 +27,7 @@ DRIVERS = (ARM, VICON, GRIPPER)
 
 
 # The largest sample a receiver accepts, by default and per topic: a sample over it is refused at
-# the edge (cellrt.bus, before it is copied or decoded) and counted, so one huge message cannot
+# the edge (cellrt.bus.session, before it is copied or decoded) and counted, so one huge message cannot
 # take a node's memory. Our biggest messages (a job's metadata with its plan and cell file, a
 # snapshot with every marker) are tens of kB.
 MAX_BYTES = 1024 * 1024

@@ -32,7 +32,7 @@ from typing import Any, Protocol
 from cellrt import contracts as c
 from cellrt import messages as m
 from cellrt import topics
-from cellrt.bus import Bus, terminate_on_signals
+from cellrt.bus.session import Bus, terminate_on_signals
 
 log = logging.getLogger("cellrt.driver")
 

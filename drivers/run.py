@@ -14,7 +14,7 @@ import logging
 import sys
 
 from cellrt import topics
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import CellrtError
 from cellrt.log import setup_logging
 from drivers.node import ActionError, run_node

@@ -18,7 +18,7 @@ import numpy as np
 from cellrt import contracts as c
 from cellrt import geometry
 from cellrt import messages as m
-from cellrt.bus import Bus
+from cellrt.bus.session import Bus
 from drivers.node import Action, ActionError, DriverNode, Refused
 from drivers.safety import check_toolpath
 from fakes.world import PlantLink

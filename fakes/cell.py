@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from cellrt import topics
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import CellrtError
 from cellrt.launch import ProcessGroup, start_router
 
@@ -27,7 +27,7 @@ class FakeCellConfig:
     z_limits_mm: tuple[float, float] = (-60.0, 20.0)
     state_file: Path | None = None  # the world persists the strip here (resume)
     job_id: str = ""  # the job the strip belongs to
-    # How each process joins the bus (cellrt.cellbus.CellBus); None: plain --bus endpoint.
+    # How each process joins the bus (cellrt.bus.cellbus.CellBus); None: plain --bus endpoint.
     cell_bus: Any = None
 
 
@@ -69,8 +69,8 @@ def up(endpoint: str | None, cell_id: str, plan_path: str | None, seed: int, spe
     """`cellrt fake-cell up`: a router and the fake cell, until Ctrl-C. On the default bus the
     credentials are made now (`cellrt ctl` and `cellrt live` find them); with `bus_config`
     every process joins as that cell file says."""
-    from cellrt.bus import terminate_on_signals
-    from cellrt.cellbus import CellBus
+    from cellrt.bus.cellbus import CellBus
+    from cellrt.bus.session import terminate_on_signals
     from cellrt.launch import ProcessGroup
 
     params: dict[str, Any] = {}

@@ -2,7 +2,7 @@
 
 For fast tests of the runtime's decisions and fault paths (and anything else that needs a cell but
 not real processes): the same World, DriverNode front ends, fake backends and Recorder as
-`fakes/cell.py` starts as processes, on a `cellrt.loopback.LoopbackHub` instead of zenoh. A node
+`fakes/cell.py` starts as processes, on a `cellrt.bus.loopback.LoopbackHub` instead of zenoh. A node
 can be crashed (its tokens vanish, as with a SIGKILL) to inject a fault.
 """
 
@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from cellrt import topics
-from cellrt.loopback import LoopbackBus, LoopbackHub
-from cellrt.recorder import Recorder
+from cellrt.bus.loopback import LoopbackBus, LoopbackHub
+from cellrt.logs.recorder import Recorder
 from fakes.plant import PlantParams
 from fakes.run import fake_node
 from fakes.world import World, serve

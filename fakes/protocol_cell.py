@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cellrt import launch, topics
-from cellrt.bus import Bus
+from cellrt.bus.session import Bus
 from cellrt.errors import CellrtError
 from cellrt.launch import ProcessGroup
 from fakes.cell import FakeCellConfig, bus_args, launcher_config

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from cellrt import topics
-from cellrt.bus import Bus, BusConfig, terminate_on_signals
+from cellrt.bus.session import Bus, BusConfig, terminate_on_signals
 from cellrt.errors import CellrtError
 from cellrt.log import setup_logging
 from drivers.node import DriverNode, make_node

@@ -581,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="JSON [dx, dy, dz] (m): where the TCP starts, from the toolpath frame's origin")
     p.add_argument("--local-control", action="store_true", help="start in local control (remote control off)")
     a = p.parse_args(argv)
-    from cellrt.bus import Bus, BusConfig, terminate_on_signals
+    from cellrt.bus.session import Bus, BusConfig, terminate_on_signals
     from cellrt.log import setup_logging
 
     setup_logging()

@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lose-labels-mm", type=float, default=None,
                    help="coupon mode: the strip's labels are lost while it bends more than this from flat")
     a = p.parse_args(argv)
-    from cellrt.bus import Bus, BusConfig, terminate_on_signals
+    from cellrt.bus.session import Bus, BusConfig, terminate_on_signals
     from cellrt.log import setup_logging
 
     setup_logging()

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from cellrt import messages as m
-from cellrt.bus import Bus
+from cellrt.bus.session import Bus
 from cellrt.clients import Commander
 from fakes.plant import Plant, PlantParams
 

@@ -12,7 +12,7 @@ from samples import all_samples  # noqa: E402
 
 from cellrt import messages as m  # noqa: E402
 from cellrt import topics  # noqa: E402
-from cellrt.bus import Bus, BusConfig, terminate_on_signals  # noqa: E402
+from cellrt.bus.session import Bus, BusConfig, terminate_on_signals  # noqa: E402
 
 CELL = "cell1"
 

@@ -15,15 +15,42 @@ import import_graph
 # The cellrt modules that start or drive drivers and fakes, and what of them each may import.
 LAUNCHERS = {
     "cellrt.dryrun": ("fakes.",),  # the dry run's fake cell
-    "cellrt.job_commands": ("fakes.",),  # `cellrt fake-cell up`
+    "cellrt.cli.job_commands": ("fakes.",),  # `cellrt fake-cell up`
     "cellrt.run_commands": ("drivers.",),  # `cellrt run` starts the real drivers from the cell file
     "cellrt.campaign_run": ("fakes.", "drivers."),  # a campaign starts the fake cell or the real drivers
     "cellrt.doe": ("fakes.plant",),  # `cellrt doe --simulate` runs the DOE on the surrogate plant
-    "cellrt.doe_commands": ("fakes.plant",),
+    "cellrt.cli.doe_commands": ("fakes.plant",),
     "cellrt.battery": ("fakes.plant",),  # the forming battery draws targets the plant can reach
     "cellrt.benchmarks.": ("fakes.", "drivers."),
 }
 
+# One direction between cellrt's packages: the model and the planner know nothing of the cell,
+# the decision core knows no bus or log, the bus knows no log, and neither the bus nor the log
+# code knows the command line, the runtime or the launchers that sequence them.
+_UPPER = ("cellrt.cli", "cellrt.runtime", "cellrt.orchestration", "cellrt.dryrun", "cellrt.run_commands",
+          "cellrt.campaign_run", "cellrt.resume", "cellrt.sequence")
+LAYERS = {
+    "cellrt.twin": ("cellrt.planning", "cellrt.cycle", "cellrt.bus", "cellrt.logs", *_UPPER),
+    "cellrt.planning": ("cellrt.cycle", "cellrt.bus", "cellrt.logs", *_UPPER),
+    "cellrt.cycle": ("cellrt.bus", "cellrt.logs", *_UPPER),
+    "cellrt.bus": ("cellrt.logs", "cellrt.cycle", "cellrt.planning", "cellrt.twin", *_UPPER),
+    "cellrt.logs": _UPPER,
+}
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def test_cellrts_packages_depend_one_way():
+    g = import_graph.build()
+    bad = sorted(
+        f"{a} imports {b}"
+        for pkg, forbidden in LAYERS.items()
+        for a, targets in g.edges.items() if _under(a, pkg)
+        for b in targets if any(_under(b, f) for f in forbidden)
+    )
+    assert not bad, "a lower layer imports a higher one:\n" + "\n".join(bad)
 
 
 def _allowed(importer: str, imported: str) -> bool:

@@ -12,9 +12,9 @@ import msgspec
 import pytest
 from test_audit_support import ROOT, advertised, dry_run_log, edit_json, rewrite, run_cli
 
-from cellrt import audit
 from cellrt import messages as m
-from cellrt.logread import LogState, iter_log
+from cellrt.logs import audit
+from cellrt.logs.logread import LogState, iter_log
 
 
 @pytest.fixture(scope="module")
@@ -167,7 +167,7 @@ def test_third_party_mcap_checker(log) -> None:
 
 
 def test_live_channel_mapping_matches_the_log(log) -> None:
-    from cellrt.foxglove import FoxgloveMapper, channel_spec
+    from cellrt.logs.foxglove import FoxgloveMapper, channel_spec
 
     st = LogState(path=log)
     msgs = list(iter_log(log, st))
@@ -194,9 +194,9 @@ def test_live_bridge_serves_the_log_channels(log) -> None:
     """A real Foxglove WebSocket server fed through the bridge advertises the log's channels and schemas."""
     import foxglove
 
-    from cellrt.bus import Received
-    from cellrt.foxglove import channel_spec
+    from cellrt.bus.session import Received
     from cellrt.live import LiveBridge
+    from cellrt.logs.foxglove import channel_spec
 
     ctx = foxglove.Context()
     server = foxglove.start_server(port=0, context=ctx)

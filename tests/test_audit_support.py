@@ -15,7 +15,7 @@ from pathlib import Path
 import msgspec
 from mcap.writer import CompressionType, Writer
 
-from cellrt.logread import LogMessage, LogState, iter_log
+from cellrt.logs.logread import LogMessage, LogState, iter_log
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = "plans/large-deformation.toml"

@@ -20,9 +20,10 @@ import procs
 import pytest
 import zenoh
 
-from cellrt import authority, topics
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
+from cellrt import topics
+from cellrt.bus import authority
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.clients import Commander, DeviceError
 from cellrt.errors import BusError
 from drivers.node import DriverNode

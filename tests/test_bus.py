@@ -11,7 +11,7 @@ import psutil
 import pytest
 
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import BadInput, BusError
 
 CELL = "cell1"

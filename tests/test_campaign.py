@@ -24,7 +24,7 @@ import psutil
 import pytest
 
 from cellrt import machine
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 from cellrt.plan import load as load_plan
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -170,8 +170,8 @@ def test_a_bad_twin_on_the_command_line_is_bad_input(tmp_path):
 def test_a_coupon_that_is_not_flat_is_refused_before_any_motion(tmp_path, monkeypatch):
     """The operator path (as on the cell): each coupon is confirmed with `cellrt ctl confirm`. Nobody
     swaps the coupon here, so part 2 finds part 1's formed strip: refused, nothing moves."""
-    from cellrt import authority
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus import authority
+    from cellrt.bus.session import Bus, BusConfig
 
     folder = tmp_path / "op"
     ep = procs.endpoint()
@@ -333,8 +333,8 @@ def test_the_recorder_gives_each_job_its_own_log_and_takes_no_path_from_the_bus(
     folder; a job id that is no plain name opens nothing; a job id seen before gets `.r1`."""
     from cellrt import messages as m
     from cellrt import topics
-    from cellrt.loopback import LoopbackBus, LoopbackHub, wait_until
-    from cellrt.recorder import Recorder
+    from cellrt.bus.loopback import LoopbackBus, LoopbackHub, wait_until
+    from cellrt.logs.recorder import Recorder
 
     hub = LoopbackHub()
     folder = tmp_path / "campaign"

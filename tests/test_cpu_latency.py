@@ -1,4 +1,4 @@
-"""The CPU wake-latency request a node holds while its bus session is open (cellrt/cpu_latency.py)."""
+"""The CPU wake-latency request a node holds while its bus session is open (cellrt/bus/cpu_latency.py)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import time
 import procs
 import pytest
 
-from cellrt import cpu_latency
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus import cpu_latency
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import BadInput
 
 CELL = "cell1"
@@ -57,7 +57,7 @@ def test_request_is_written_held_by_every_user_and_dropped_with_the_last(device)
 def test_no_access_is_not_an_error(tmp_path, monkeypatch, caplog):
     monkeypatch.setattr(cpu_latency, "DEVICE", str(tmp_path / "missing" / "cpu_dma_latency"))
     monkeypatch.setattr(cpu_latency, "_warned", False)
-    caplog.set_level("INFO", logger="cellrt.cpu_latency")
+    caplog.set_level("INFO", logger="cellrt.bus.cpu_latency")
     assert not cpu_latency.acquire(0)
     assert cpu_latency.held() is None
     cpu_latency.release(0)

@@ -15,7 +15,7 @@ import psutil
 import pytest
 
 from cellrt import machine
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 
 ROOT = Path(__file__).resolve().parent.parent
 LARGE = (ROOT / "plans" / "large-deformation.toml").read_text()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_audit_support import dry_run_log, run_cli
 
-from cellrt import audit, training_set
+from cellrt.logs import audit, training_set
 from cellrt.twin import dataset, twinfile
 
 TINY = {"n_obs": 8, "hidden_enc": [8], "hidden_dec": [8], "epochs": 3, "val_parts": 1, "batch_size": 8,

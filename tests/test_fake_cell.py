@@ -8,7 +8,7 @@ import procs
 import pytest
 
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.clients import ArmClient, Commander, DeviceError, GripperClient, ViconClient
 from cellrt.launch import ProcessGroup
 from cellrt.twin import chebyshev
@@ -82,7 +82,7 @@ def test_fake_cell_up_command_serves_until_sigterm():
     line = p.stdout.readline().decode()
     assert f"fake cell cell1 up on {ep}" in line, p.stderr.read().decode()
     # The default bus admits only the cell's own identities: the launcher's is in its runtime dir.
-    from cellrt import authority
+    from cellrt.bus import authority
 
     config = authority.find_config("launcher", "cell1", ep)
     assert config is not None and str(config.parent) in line

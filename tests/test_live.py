@@ -16,9 +16,9 @@ import pytest
 from test_dry_run import _wait_line, plan_file
 from websockets.sync.client import connect
 
-from cellrt import audit
 from cellrt.live import operator_request
-from cellrt.logread import LogState, iter_log
+from cellrt.logs import audit
+from cellrt.logs.logread import LogState, iter_log
 
 ROOT = Path(__file__).resolve().parent.parent
 LAYOUT = ROOT / "docs" / "foxglove-layout.json"

@@ -16,11 +16,12 @@ import pytest
 from mcap.opcode import Opcode
 from test_audit_support import ROOT, dry_run_log, run_cli
 
-from cellrt import audit, resume
 from cellrt import messages as m
+from cellrt import resume
 from cellrt.errors import BadInput
-from cellrt.logread import LogState, _Guarded, _records, iter_log, read_attachment
-from cellrt.recorder import McapSink
+from cellrt.logs import audit
+from cellrt.logs.logread import LogState, _Guarded, _records, iter_log, read_attachment
+from cellrt.logs.recorder import McapSink
 
 
 @pytest.fixture(scope="module")

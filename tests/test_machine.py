@@ -127,8 +127,8 @@ def test_states_and_triggers_are_the_strings_the_log_carries():
 
 def test_an_old_logs_states_pass_the_enum_checks():
     """The fixture log (recorded before the states were an enum) audits without a state problem."""
-    from cellrt.audit import state_problems
-    from cellrt.joblog import read_log
+    from cellrt.logs.audit import state_problems
+    from cellrt.logs.joblog import read_log
 
     log = read_log(Path(__file__).parent / "fixtures" / "large-deformation-2026-12.mcap")
     assert log.transitions and state_problems(log) == []

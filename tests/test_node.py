@@ -6,7 +6,7 @@ import time
 import pytest
 
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.clients import Commander, DeviceError
 from drivers.node import ActionError, DriverNode, Refused
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellrt import logtarget
 from cellrt.benchmarks.fault_harness import MAX_CYCLES, fault_plan, read_log
 from cellrt.errors import BadInput
-from cellrt.recorder import McapSink, job_identity
+from cellrt.logs import logtarget
+from cellrt.logs.recorder import McapSink, job_identity
 from fakes.plant import PlantParams
 from fakes.world import World
 

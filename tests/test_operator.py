@@ -17,7 +17,8 @@ import pytest
 from test_audit_support import ROOT, run_cli
 from test_dry_run import _wait_line, plan_file
 
-from cellrt import audit, jobfile
+from cellrt import jobfile
+from cellrt.logs import audit
 from cellrt.progress import Display, pass_percent
 
 
@@ -198,8 +199,8 @@ def test_a_question_is_answered_over_the_bus_or_refused(answer, tmp_path) -> Non
 
     from cellrt import messages as m
     from cellrt import topics
+    from cellrt.bus.loopback import wait_until
     from cellrt.dryrun import DryRunOptions, prepare
-    from cellrt.loopback import wait_until
     from cellrt.runtime import Runtime
     from fakes.inprocess import InProcessCell
 

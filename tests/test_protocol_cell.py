@@ -11,7 +11,7 @@ import pytest
 import pyvicon_datastream  # noqa: F401 - the real SDKs are what these tests are about: missing must fail
 import rtde_control  # noqa: F401
 
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.dryrun import DryRunOptions, prepare
 from cellrt.launch import ProcessGroup
 from fakes.cell import start_router

@@ -13,8 +13,8 @@ from samples import all_samples
 
 from cellrt import messages as m
 from cellrt.errors import BadInput
-from cellrt.logread import LogState, iter_log
-from cellrt.recorder import McapSink
+from cellrt.logs.logread import LogState, iter_log
+from cellrt.logs.recorder import McapSink
 
 CELL = "cell1"
 
@@ -22,7 +22,7 @@ CELL = "cell1"
 def start_recorder(ep: str, out, flush: str = "0.5") -> subprocess.Popen:
     p = procs.cellrt("record", "--bus", ep, "--cell-id", CELL, "--out", str(out), "--flush-period", flush)
     deadline = time.monotonic() + 15
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
 
     with Bus(BusConfig.client(ep), CELL, "probe") as bus:
         missing = bus.wait_for({"recorder"}, max(0.1, deadline - time.monotonic()))
@@ -148,7 +148,7 @@ def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(ro
     import psutil
     import zenoh
 
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
 
     out = tmp_path / "big.mcap"
     rec = start_recorder(router, out)
@@ -184,14 +184,14 @@ def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(ro
 def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
     from types import SimpleNamespace
 
-    from cellrt.bus import Received
-    from cellrt.recorder import Recorder
+    from cellrt.bus.session import Received
+    from cellrt.logs.recorder import Recorder
 
     class NoSink:
         def __init__(self, *a, **k):
             pass
 
-    import cellrt.recorder as recorder_mod
+    import cellrt.logs.recorder as recorder_mod
 
     real = recorder_mod.McapSink
     recorder_mod.McapSink = NoSink  # the queue alone: no file, no writer thread

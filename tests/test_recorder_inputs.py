@@ -18,8 +18,8 @@ import pytest
 import zenoh
 
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
-from cellrt.logread import LogState, iter_log, read_attachment
+from cellrt.bus.session import Bus, BusConfig
+from cellrt.logs.logread import LogState, iter_log, read_attachment
 from cellrt.twin import twinfile
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,7 +8,8 @@ import msgspec
 import pytest
 from test_audit_support import ROOT, dry_run_log, edit_json, rewrite, run_cli
 
-from cellrt import replay
+from cellrt.logs import replay
+from cellrt.logs.logread import iter_log
 from cellrt.twin import twinfile
 
 
@@ -57,7 +58,7 @@ def test_changed_toolpath_is_reported_with_its_cycle(log, tmp_path, capsys) -> N
 
 
 def test_changed_rls_decision_is_reported(log, tmp_path) -> None:
-    rls = [msgspec.json.decode(x.data)["cycle"] for x in __import__("cellrt.logread").logread.iter_log(log)
+    rls = [msgspec.json.decode(x.data)["cycle"] for x in iter_log(log)
            if x.type_name == "RlsUpdate"]
     k = rls[0]
 

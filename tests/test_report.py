@@ -12,7 +12,7 @@ import pytest
 from test_audit_support import dry_run_log
 
 from cellrt import cli
-from cellrt.report import FIGURES
+from cellrt.logs.report import FIGURES
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -81,8 +81,8 @@ def test_report_renders_in_chromium(log, report_dir, tmp_path) -> None:
     # The verdict banner is drawn in its verdict's colour, near the top of the page.
     import matplotlib.image as mpimg
 
-    from cellrt import audit
-    from cellrt.report import VERDICT_COLOURS
+    from cellrt.logs import audit
+    from cellrt.logs.report import VERDICT_COLOURS
 
     s, _ = audit.audit(log)
     want = np.array([int(VERDICT_COLOURS[s["verdict"]][i:i + 2], 16) for i in (1, 3, 5)])
@@ -92,7 +92,7 @@ def test_report_renders_in_chromium(log, report_dir, tmp_path) -> None:
 
 
 def test_page_text_has_the_verdict_banner_details_and_every_figure(log, report_dir) -> None:
-    from cellrt import audit
+    from cellrt.logs import audit
 
     s, _ = audit.audit(log)
     page = (report_dir / "index.html").read_text()
@@ -110,7 +110,7 @@ def test_page_text_has_the_verdict_banner_details_and_every_figure(log, report_d
 
 
 def test_error_axis_is_linear_from_cycle_0_and_colours_are_distinct(log) -> None:
-    from cellrt import audit, report
+    from cellrt.logs import audit, report
 
     s, _ = audit.audit(log)
     plt = report._plt()

@@ -15,7 +15,7 @@ import procs
 import psutil
 import pytest
 
-from cellrt.logread import iter_log
+from cellrt.logs.logread import iter_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,7 +1,7 @@
 """The runtime's job, fault, abort and pause paths on the in-process cell (loopback bus, no processes).
 
 The same Runtime, DriverNode front ends, fake backends, World and Recorder as a dry run, with the
-zenoh transport replaced by cellrt.loopback: each job takes well under a second, so the fault paths
+zenoh transport replaced by cellrt.bus.loopback: each job takes well under a second, so the fault paths
 get tests that do not race a loaded machine. The process-level tests (tests/faults/) keep checking
 the same paths over the real bus.
 """
@@ -15,8 +15,8 @@ import pytest
 
 from cellrt import messages as m
 from cellrt import topics
+from cellrt.bus.loopback import key_matches, wait_until
 from cellrt.dryrun import DryRunOptions, prepare
-from cellrt.loopback import key_matches, wait_until
 from cellrt.runtime import Runtime
 from fakes.inprocess import InProcessCell
 
@@ -71,8 +71,8 @@ def test_key_expressions_match_like_zenoh():
 
 def test_a_whole_job_in_process_is_the_dry_run_job(prep, tmp_path):
     """Every cycle passes every state, the log is whole, and replay makes the same decisions."""
-    from cellrt.audit import audit
-    from cellrt.replay import replay
+    from cellrt.logs.audit import audit
+    from cellrt.logs.replay import replay
 
     with _cell(prep, tmp_path) as cell:
         rt = Runtime(prep.plan, prep.twin, cell.bus(topics.RUNTIME), twin_hash=prep.twin_hash)

@@ -28,7 +28,7 @@ import pytest
 
 from cellrt import messages as m
 from cellrt import topics
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import BadInput, BusError
 from cellrt.twin import chebyshev, dataset, twinfile
 from drivers.node import DriverNode, Refused
@@ -154,8 +154,8 @@ def test_the_example_cell_file(pki, tmp_path):
     acl = router.zenoh["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert router.zenoh["transport/link/protocols"] == ["tls"]
-    # The rules are the role table's (cellrt/authority.py), with certificate CNs as the subjects.
-    from cellrt import authority
+    # The rules are the role table's (cellrt/bus/authority.py), with certificate CNs as the subjects.
+    from cellrt.bus import authority
 
     assert acl == authority.access_control(CELL, subject_key="cert_common_names")
     rules = {r["id"]: r for r in acl["rules"]}
@@ -478,7 +478,7 @@ def test_a_plan_with_code_looking_content_is_only_data(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_a_log_with_code_looking_content_is_only_data(tmp_path):
-    from cellrt.recorder import McapSink
+    from cellrt.logs.recorder import McapSink
 
     marker = tmp_path / "EXECUTED"
     codes = _code(marker)

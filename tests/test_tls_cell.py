@@ -16,9 +16,9 @@ import json5
 import procs
 import pytest
 
-from cellrt import audit
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.errors import BusError
+from cellrt.logs import audit
 
 ROOT = Path(__file__).resolve().parent.parent
 NODES = ["runtime", "recorder", "arm", "vicon", "gripper", "plant", "launcher", "operator"]

@@ -11,9 +11,9 @@ import msgspec
 import pytest
 from test_audit_support import ROOT, dry_run_log, rewrite, run_cli
 
-from cellrt import audit, replay
 from cellrt import verdict as v
-from cellrt.logread import LogState, iter_log
+from cellrt.logs import audit, replay
+from cellrt.logs.logread import LogState, iter_log
 
 
 def test_judge_and_exit_codes() -> None:

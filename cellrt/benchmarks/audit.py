@@ -69,8 +69,8 @@ def _frames(n: int, markers: int, seed: int = 0) -> list[bytes]:
 
 def make_big_log(job_log: Path, out: Path, target_bytes: int) -> int:
     """The job's messages with a dense Vicon stream in between, until the file is ~target_bytes."""
-    from cellrt.logread import iter_log
-    from cellrt.recorder import McapSink
+    from cellrt.logs.logread import iter_log
+    from cellrt.logs.recorder import McapSink
 
     job = list(iter_log(job_log))
     pool = _frames(24, 2000)
@@ -136,7 +136,7 @@ def run(report) -> dict[str, float]:
 
 
 def _crc_times(log: Path) -> tuple[float, float]:
-    from cellrt import audit
+    from cellrt.logs import audit
 
     def timed(validate: bool) -> float:
         t0 = time.perf_counter()

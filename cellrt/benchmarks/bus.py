@@ -5,10 +5,10 @@ what it hears. The figure is what one command/reply costs the runtime on this
 machine's loopback, before any JSON.
 
 The headline figures run on the default bus as a launcher makes it: per-node
-user/password authentication and the access rules on the router (cellrt/authority.py,
+user/password authentication and the access rules on the router (cellrt/bus/authority.py,
 with two bench identities that may only ping and echo). Baselines in the same run: the
 same 100 B round trip on a router without authentication or rules (what security
-costs), with no CPU wake-latency request (cellrt/cpu_latency.py: what the nodes hold by
+costs), with no CPU wake-latency request (cellrt/bus/cpu_latency.py: what the nodes hold by
 default), one hop with no router between the two processes, and the floor: the same
 round trip between three processes that use eclipse-zenoh alone (no cellrt code at all:
 a plain router, a plain echo, a plain pinger), which is what the library costs on this
@@ -24,9 +24,9 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from cellrt import authority, cpu_latency
 from cellrt.benchmarks import procs
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus import authority, cpu_latency
+from cellrt.bus.session import Bus, BusConfig
 
 CELL = "bench"
 NO_REQUEST = {cpu_latency.ENV: "off"}
@@ -38,7 +38,7 @@ ROLES = {
 
 
 def _echo(ep: str, config: str = "") -> None:
-    from cellrt.bus import terminate_on_signals
+    from cellrt.bus.session import terminate_on_signals
 
     cfg = BusConfig.from_file(config) if config else BusConfig.client(ep)
     with terminate_on_signals() as stop, Bus(cfg, CELL, "echo") as bus:

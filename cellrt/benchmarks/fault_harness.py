@@ -25,7 +25,7 @@ import psutil
 
 from cellrt import launch, topics
 from cellrt import messages as m
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 from cellrt.machine import State
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -246,7 +246,7 @@ class Probe:
     """A bus session beside the runtime: records what it publishes and fires the injection."""
 
     def __init__(self, ep: str, cell_id: str, case: FaultCase, fire) -> None:
-        from cellrt.bus import Bus, BusConfig
+        from cellrt.bus.session import Bus, BusConfig
 
         self.case = case
         self.fire = fire
@@ -255,7 +255,7 @@ class Probe:
         self.out = FaultOutcome(case, None, "", "", Path(), None)
         self._lock = threading.Lock()
         # The dry run's bus admits only the identities its launcher made: listen as its viewer.
-        from cellrt import authority
+        from cellrt.bus import authority
 
         found = authority.find_config("viewer", cell_id, ep)
         self.bus = Bus(BusConfig.from_file(found) if found is not None else BusConfig.client(ep), cell_id,

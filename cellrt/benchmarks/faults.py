@@ -62,7 +62,7 @@ from cellrt.benchmarks.fault_harness import (
     stop_processes,
     wait_port,
 )
-from cellrt.logread import LogState
+from cellrt.logs.logread import LogState
 from cellrt.machine import State
 
 ORPHAN_WAIT_S = 3.0  # every child of a launcher that died is gone this long after its death

@@ -22,15 +22,15 @@ import time
 from pathlib import Path
 
 from cellrt.benchmarks import procs
-from cellrt.bus import Bus, BusConfig
-from cellrt.logread import LogState, iter_log
+from cellrt.bus.session import Bus, BusConfig
+from cellrt.logs.logread import LogState, iter_log
 
 CELL = "bench"
 
 
 def _publisher(ep: str, size: str, n: str, rate: str) -> None:
     from cellrt import messages as m
-    from cellrt.bus import terminate_on_signals
+    from cellrt.bus.session import terminate_on_signals
 
     with terminate_on_signals() as stop, Bus(BusConfig.client(ep), CELL, "load") as bus:
         key = f"cell/{CELL}/load/heartbeat"

@@ -131,7 +131,7 @@ class RoundTrips:
 
 def round_trips(n: int = 1000, load: int = 2, node: str = "gripper", timeout_s: float = 2.0) -> RoundTrips:
     """n pings to a fake driver process over a router, with `load` busy cores."""
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
     from cellrt.clients import Commander, DeviceError
 
     with procs.router() as ep:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from cellrt import launch, topics
 from cellrt import messages as m
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 from cellrt.machine import State
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,7 +65,7 @@ class StopOutcome:
 def frozen_mid_pass(workdir: Path, delay_s: float = 0.15, timeout_s: float = 90.0,
                     arm_options: dict | None = None) -> StopOutcome:
     """One protocol-level job with the fake UR frozen `delay_s` into the first forward pass."""
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
     from cellrt.launch import ProcessGroup, start_router
     from fakes.protocol_cell import ProtocolCellConfig, start_fakes
 

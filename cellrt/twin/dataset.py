@@ -8,7 +8,7 @@
 - names: one label per part ("file.npz#3" or the file's own `names` array).
 
 `load(paths, loaders)` dispatches on the file suffix; by default it reads `.npz` files only.
-Job logs are read by cellrt.training_set, which passes its `.mcap` loader: the twin package
+Job logs are read by cellrt.logs.training_set, which passes its `.mcap` loader: the twin package
 never imports the log code, which depends on it. A directory is read by the loader under the
 key `FOLDER` when the caller passes one (a campaign folder), else refused.
 """

@@ -45,7 +45,7 @@ import pytest
 
 from cellrt import cli, topics
 from cellrt import messages as m
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 from cellrt.clients import Commander, DeviceError, ViconClient
 from cellrt.errors import BadInput
 from cellrt.twin import dataset, twinfile

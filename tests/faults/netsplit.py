@@ -142,7 +142,7 @@ def runtime_main(argv: list[str]) -> int:
     import json
     import time
 
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
     from cellrt.dryrun import DryRunOptions, prepare
     from cellrt.errors import CellrtError
     from cellrt.log import setup_logging
@@ -191,7 +191,7 @@ def watch_main(argv: list[str]) -> int:
 
     from cellrt import messages as m
     from cellrt import topics
-    from cellrt.bus import Bus, BusConfig
+    from cellrt.bus.session import Bus, BusConfig
 
     ep, state, cycle = argv[0], argv[1], int(argv[2])
     config = BusConfig.from_file(argv[3]) if len(argv) > 3 else BusConfig.client(ep)

@@ -97,7 +97,7 @@ def start_cell(net: netsplit.NetPair, plan: Path, log: Path):
 
 def credentials(node: str) -> str:
     """`node`'s bus config of the fake cell on CELL_EP (its launcher made it: docs/security.md)."""
-    from cellrt import authority
+    from cellrt.bus import authority
 
     found = authority.find_config(node, "cell1", CELL_EP)
     assert found is not None, "the fake cell's credentials are not in the runtime directory"

@@ -18,7 +18,7 @@ import pytest
 from faultcheck import HANG_BUDGET_MS, KILL_BUDGET_MS, STOP_AFTER_FAULT_MS
 
 from cellrt.benchmarks.fault_harness import FaultCase, fault_plan, run_fault_job
-from cellrt.logread import LogState, iter_log
+from cellrt.logs.logread import LogState, iter_log
 
 
 @pytest.fixture(scope="module")

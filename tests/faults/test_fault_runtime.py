@@ -1,6 +1,6 @@
 """The runtime itself (the `cellrt dry-run` parent process) SIGKILLed, or hung, mid-job.
 
-Killed: its children (router, recorder, fake cell) see their lifelines end (cellrt/lifeline.py) and
+Killed: its children (router, recorder, fake cell) see their lifelines end (cellrt/bus/lifeline.py) and
 stop by themselves: the drivers stop their devices and leave, the recorder waits for them and
 closes the log, the router goes last. Expected: the log is
 readable and, because the recorder survived, complete; it holds the CycleRecords of the

@@ -9,7 +9,7 @@ CODE = """
 import sys
 import numpy as np
 from cellrt.twin import lift, rls, twinfile
-import cellrt.twin_commands
+import cellrt.cli.twin_commands
 t = twinfile.load(sys.argv[1])
 z = t.lift(np.linspace(0.0, 10.0, 8))
 x = t.decode(t.step(z, np.array([-10.0, -5.0, 1.0, 0.0, 0.0])))

@@ -14,7 +14,7 @@ import threading
 
 from cellrt import messages as m
 from cellrt import topics
-from cellrt.bus import Bus
+from cellrt.bus.session import Bus
 from cellrt.errors import JobFault
 
 DEADLINE_S = 2.0  # the recorder flushes and answers within ms; seconds behind is a recorder that is not writing

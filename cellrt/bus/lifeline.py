@@ -30,7 +30,7 @@ import stat
 import threading
 from collections.abc import Callable, Iterator
 
-log = logging.getLogger("cellrt.lifeline")
+log = logging.getLogger("cellrt.bus.lifeline")
 
 LIFELINE_ENV = "CELLRT_LIFELINE"  # "<launcher pid>:<1 if PR_SET_PDEATHSIG is wanted>"
 ORPHAN_EXIT_S = 2.5  # a child whose launcher died exits at the latest this long after

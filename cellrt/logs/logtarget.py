@@ -25,7 +25,7 @@ def job_bytes(cycles: int, twin_bytes: int = 0) -> int:
 
 def check(path: Path, need_bytes: int, where: str = "--log") -> None:
     """Raise BadInput (exit 2) unless `path` is a new log name in a writable directory with room."""
-    from cellrt.recorder import part_path
+    from cellrt.logs.recorder import part_path
 
     for p in (path, part_path(path)):
         if p.exists() or p.is_symlink():

@@ -3,7 +3,7 @@ request) from a command line, a cell file or defaults, checked before any sessio
 
 A typo in an endpoint, a TLS setting on a plain tcp/ endpoint or a certificate that is not there
 is bad input naming the file and the key (exit 2), never a session that fails to open later or,
-worse, opens without the protection that was asked for. `cellrt.bus.Bus` opens a session from it.
+worse, opens without the protection that was asked for. `cellrt.bus.session.Bus` opens a session from it.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 
 import zenoh
 
-from cellrt import cpu_latency
+from cellrt.bus import cpu_latency
 from cellrt.errors import BadInput
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -42,7 +42,7 @@ class BusConfig:
     connect_timeout_ms: int = 3000
     zenoh: dict[str, Any] = field(default_factory=dict)
     # The CPU wake-up latency (us) requested while the session is open; None asks for nothing
-    # (cellrt/cpu_latency.py says why a bus round trip depends on it).
+    # (cellrt/bus/cpu_latency.py says why a bus round trip depends on it).
     wake_latency_us: int | None = field(default_factory=cpu_latency.default_request)
     source: str = ""  # the cell file this came from: every error about it names the file
 

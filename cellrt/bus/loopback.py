@@ -31,7 +31,7 @@ from typing import Any
 
 import zenoh
 
-from cellrt.bus import Bus, BusConfig
+from cellrt.bus.session import Bus, BusConfig
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -115,7 +115,7 @@ class _Delivery:
             except Exception:  # zenoh prints and swallows a callback's exception: so do we
                 import logging
 
-                logging.getLogger("cellrt.loopback").exception("callback failed")
+                logging.getLogger("cellrt.bus.loopback").exception("callback failed")
 
 
 _STOP = object()

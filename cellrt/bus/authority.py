@@ -258,7 +258,7 @@ def find_config(node: str, cell_id: str, endpoint: str | None = None) -> Path | 
     return path
 
 
-if __name__ == "__main__":  # the rules as a TLS cell file carries them: python -m cellrt.authority CELL_ID
+if __name__ == "__main__":  # the rules as a TLS cell file carries them: python -m cellrt.bus.authority CELL_ID
     import sys
 
     print(json.dumps(access_control(sys.argv[1] if len(sys.argv) > 1 else "cell1", subject_key="cert_common_names"),

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cellrt.audit import format_text, operator_text, verdict
 from cellrt.errors import BadInput
-from cellrt.joblog import JobLog
+from cellrt.logs.audit import format_text, operator_text, verdict
+from cellrt.logs.joblog import JobLog
 from cellrt.verdict import describe
 
 

@@ -1,8 +1,8 @@
 """One job's log as the log code reads it: `read_log` makes one streaming pass and keeps a `JobLog`
 (the runtime's decisions, counts and the problems met on the way); `stored_plan` is the job's plan.
 
-`cellrt audit` (cellrt/audit.py) checks and summarises a JobLog, `cellrt replay` re-decides from it
-and the training-set export (cellrt/training_set.py) takes its cycles. What is decoded: the runtime's
+`cellrt audit` (cellrt/logs/audit.py) checks and summarises a JobLog, `cellrt replay` re-decides from it
+and the training-set export (cellrt/logs/training_set.py) takes its cycles. What is decoded: the runtime's
 low-rate channels into their typed messages; the high-rate streams are only counted and their
 sequence numbers checked, so a log of any size is read in bounded memory. Nothing from a log is
 executed: the stored plan is parsed with tomllib (`cellrt.plan.loads`).
@@ -19,7 +19,7 @@ import msgspec
 
 from cellrt import messages as m
 from cellrt.errors import BadInput
-from cellrt.logread import MCAP_MAGIC, LogState, iter_log, open_regular
+from cellrt.logs.logread import MCAP_MAGIC, LogState, iter_log, open_regular
 from cellrt.machine import TERMINAL
 
 # Decoded by type name; a Snapshot or Toolpath only on the runtime's own topic (the driver's

@@ -17,14 +17,14 @@ def register(sub) -> None:
                    "or a campaign folder (parts done, refused, faulted, missing; every part's log audited)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--report", metavar="DIR", help="also write a self-contained HTML report with figures into DIR")
-    p.set_defaults(handler="cellrt.audit_commands:audit_main")
+    p.set_defaults(handler="cellrt.cli.audit_commands:audit_main")
 
     p = sub.add_parser("replay", help="re-run the twin and the MPC on a log's measurements and compare the decisions")
     p.add_argument("log", metavar="LOG")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--twin", metavar="TWIN", help="the twin file (default: the job's twin_path, else the copy attached to the log)")
     p.add_argument("--tol", type=float, default=1e-9, metavar="MM", help="largest difference counted as identical (default 1e-9 mm)")
-    p.set_defaults(handler="cellrt.audit_commands:replay_main")
+    p.set_defaults(handler="cellrt.cli.audit_commands:replay_main")
 
     p = sub.add_parser("export", help="measured states and applied toolpaths of logged jobs as a training set")
     p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs, one part (job) each")
@@ -33,9 +33,9 @@ def register(sub) -> None:
     out.add_argument("--csv", metavar="FILE", help="one row per part and cycle: x1..x8, z1..z20")
     p.add_argument("--strict", action="store_true",
                    help="refuse logs with different cycle counts (default: truncate every part to the common count)")
-    p.set_defaults(handler="cellrt.audit_commands:export_main")
+    p.set_defaults(handler="cellrt.cli.audit_commands:export_main")
 
-    from cellrt.bus_commands import add_bus_args
+    from cellrt.cli.bus_commands import add_bus_args
 
     p = sub.add_parser("live", help="a Foxglove WebSocket server that shows the cell's bus live (extra [live])")
     add_bus_args(p)
@@ -43,13 +43,13 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=8765, help="port (default 8765, Foxglove's)")
     p.add_argument("--operator", action="store_true",
                    help="join as the operator and offer pause, resume, abort and confirm as Foxglove services")
-    p.set_defaults(handler="cellrt.audit_commands:live_main")
+    p.set_defaults(handler="cellrt.cli.audit_commands:live_main")
 
 
 def audit_main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from cellrt import audit
+    from cellrt.logs import audit
 
     if Path(args.log).is_dir():
         from cellrt import campaign
@@ -60,7 +60,7 @@ def audit_main(args: argparse.Namespace) -> int:
 
     summary, log = audit.audit(args.log)
     if args.report:
-        from cellrt.report import write_report
+        from cellrt.logs.report import write_report
 
         index = write_report(summary, log, args.report)
         sys.stderr.write(f"cellrt audit: report written to {index}\n")
@@ -73,7 +73,7 @@ def audit_main(args: argparse.Namespace) -> int:
 
 
 def replay_main(args: argparse.Namespace) -> int:
-    from cellrt import replay
+    from cellrt.logs import replay
 
     result = replay.replay(args.log, twin=args.twin, tol_mm=args.tol)
     if args.json:
@@ -84,7 +84,7 @@ def replay_main(args: argparse.Namespace) -> int:
 
 
 def export_main(args: argparse.Namespace) -> int:
-    from cellrt import training_set
+    from cellrt.logs import training_set
 
     def note(line: str) -> None:
         sys.stderr.write(f"cellrt export: {line}\n")

@@ -3,7 +3,7 @@
 Two setups, the same for every launcher (`cellrt dry-run`, `run`, `resume`, `fake-cell up`):
 
 - the default one-host bus: a router on a loopback port and per-node credentials made now
-  (`cellrt.authority.CellCredentials`); each child gets `--bus-config <its own file>`;
+  (`cellrt.bus.authority.CellCredentials`); each child gets `--bus-config <its own file>`;
 - a cell file (`--bus-config FILE`, e.g. plans/cell-tls.json5): every process gets that file, the
   router with role router, each node with its own name (`{node}` picks its certificate).
 
@@ -18,8 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellrt.authority import CellCredentials, Role
-from cellrt.bus import BusConfig
+from cellrt.bus.authority import CellCredentials, Role
+from cellrt.bus.session import BusConfig
 from cellrt.launch import free_endpoint
 
 
@@ -34,7 +34,7 @@ class CellBus:
     @classmethod
     def join(cls, cell_id: str, endpoint: str) -> CellBus:
         """A router that runs already, at `endpoint`."""
-        from cellrt import authority
+        from cellrt.bus import authority
 
         cells = authority.running_cells(cell_id, endpoint)
         if not cells:
@@ -47,7 +47,7 @@ class CellBus:
     def open(cls, cell_id: str, endpoint: str | None = None, bus_config: str | Path | None = None,
              roles: dict[str, Role] | None = None) -> CellBus:
         """The default bus (fresh credentials; `endpoint` or a free loopback port; `roles`, default
-        cellrt.authority.ROLES) or the cell file's."""
+        cellrt.bus.authority.ROLES) or the cell file's."""
         if bus_config is not None:
             path = Path(bus_config)
             router = BusConfig.from_file(path, role="router")  # checked now: bad input before anything starts

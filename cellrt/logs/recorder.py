@@ -14,7 +14,7 @@
   writer thread drains it. Publishers are never blocked; a full queue drops the
   sample, counts it, logs it loudly, and the counts are published (RecorderStats)
   and stored in the log. A sample over its topic's size limit never gets this far
-  (cellrt.bus refuses it at the edge and counts it).
+  (cellrt.bus.session refuses it at the edge and counts it).
 - Job metadata (software version, plan, cell file, twin hash) and one record per
   completed cycle are also written as MCAP metadata records; the plan and cell
   file are attached, from the bytes the runtime published.
@@ -57,16 +57,16 @@ from mcap.writer import CompressionType, Writer
 
 from cellrt import __version__, topics
 from cellrt import messages as m
-from cellrt.bus import Bus, Received
+from cellrt.bus.session import Bus, Received
 
-log = logging.getLogger("cellrt.recorder")
+log = logging.getLogger("cellrt.logs.recorder")
 
 PART_SUFFIX = ".part"
 LOG_FILE_MODE = 0o600
 _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description": "a payload of unknown type"})
 
 
-# Types that get a Foxglove view (cellrt.foxglove.FoxgloveMapper) or attach the twin (JobMetadata).
+# Types that get a Foxglove view (cellrt.logs.foxglove.FoxgloveMapper) or attach the twin (JobMetadata).
 _FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata",
                              "OperatorEvent"})
 
@@ -103,7 +103,7 @@ class McapSink:
         fd = os.open(self.part, os.O_WRONLY | os.O_CREAT | os.O_EXCL, LOG_FILE_MODE)
         self._file = os.fdopen(fd, "wb")
         # Data-section CRC on: the metadata records (job, cycles, the recorder's counts) have no CRC
-        # of their own, and a closed log must prove every byte of them (cellrt/logread.py).
+        # of their own, and a closed log must prove every byte of them (cellrt/logs/logread.py).
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                               enable_data_crcs=True)
         self._writer.start(profile="", library=f"cellrt {__version__}")
@@ -311,7 +311,8 @@ class Recorder:
         """Load what the Foxglove view needs now (numpy, the geometry) rather than on the writer thread at a
         job's first capture, where it held the log a second behind the job on a loaded machine."""
         try:
-            from cellrt import foxglove, geometry  # noqa: F401
+            from cellrt import geometry  # noqa: F401
+            from cellrt.logs import foxglove
 
             self._fox_mapper = foxglove.FoxgloveMapper()
         except Exception as e:  # the view is optional; the data is not
@@ -436,14 +437,14 @@ class Recorder:
             with contextlib.suppress(Exception):
                 token.undeclare()
 
-    # --- Foxglove extras (the mapping lives in cellrt.foxglove; kept apart from the write path above) ---
+    # --- Foxglove extras (the mapping lives in cellrt.logs.foxglove; kept apart from the write path above) ---
 
     def _foxglove_extras(self, r: Received) -> None:
         """foxglove.Log / foxglove.SceneUpdate channels beside the bus channels, and the twin file attached."""
         if r.type_name not in _FOXGLOVE_TYPES:  # the hot path: most samples have no Foxglove view
             return
         try:
-            from cellrt import foxglove
+            from cellrt.logs import foxglove
 
             mapper = getattr(self, "_fox_mapper", None)
             if mapper is None:

@@ -40,18 +40,18 @@ def register(sub) -> None:
                    help="leave the creation time and the training's timings out of the header: the same data, "
                    "config and software give the same file, bit for bit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(handler="cellrt.twin_commands:train_main")
+    p.set_defaults(handler="cellrt.cli.twin_commands:train_main")
 
     t = sub.add_parser("twin", help="inspect or export a twin file")
     tsub = t.add_subparsers(dest="twin_command", metavar="ACTION", required=True)
     s = tsub.add_parser("show", help="metrics, shapes and provenance of a twin")
     s.add_argument("twin", metavar="TWIN")
     s.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    s.set_defaults(handler="cellrt.twin_commands:show_main")
+    s.set_defaults(handler="cellrt.cli.twin_commands:show_main")
     e = tsub.add_parser("export", help="write A, B, PCA, Chebyshev basis and weights as a plain npz")
     e.add_argument("twin", metavar="TWIN")
     e.add_argument("--npz", required=True, metavar="FILE")
-    e.set_defaults(handler="cellrt.twin_commands:export_main")
+    e.set_defaults(handler="cellrt.cli.twin_commands:export_main")
 
 
 # --- train -------------------------------------------------------------------------
@@ -60,8 +60,8 @@ def register(sub) -> None:
 def train_main(args) -> int:
     import msgspec
 
-    from cellrt import training_set
     from cellrt.errors import BadInput
+    from cellrt.logs import training_set
     from cellrt.twin import train, twinfile
 
     cfg = train.load_config(args.config)

@@ -16,12 +16,12 @@ def bus_config(args: argparse.Namespace, role: str = "client", node: str | None 
     """--bus-config FILE; else, for a node of a cell this user's launcher runs (the cell id, and
     --bus when given, say which), that node's credentials from the cell's runtime directory; else
     a plain session on --bus (a router started without a config admits anyone)."""
-    from cellrt.bus import BusConfig
+    from cellrt.bus.session import BusConfig
 
     if getattr(args, "bus_config", None):
         return BusConfig.from_file(args.bus_config, role=role)
     if node is not None and role != "router":
-        from cellrt import authority
+        from cellrt.bus import authority
 
         found = authority.find_config(node, args.cell_id, args.bus or None)
         if found is not None:
@@ -32,7 +32,7 @@ def bus_config(args: argparse.Namespace, role: str = "client", node: str | None 
 def register(sub) -> None:
     p = sub.add_parser("router", help="run the cell's bus hub (a zenoh router, loopback by default)")
     add_bus_args(p)
-    p.set_defaults(handler="cellrt.bus_commands:router_main")
+    p.set_defaults(handler="cellrt.cli.bus_commands:router_main")
 
     p = sub.add_parser("record", help="record everything on the cell's bus into one MCAP file")
     add_bus_args(p)
@@ -42,11 +42,11 @@ def register(sub) -> None:
     p.add_argument("--job-id", default="", metavar="ID", help="only this job's metadata becomes the log's job record")
     p.add_argument("--split-jobs", metavar="DIR",
                    help="a new log per job in DIR, named after its job id (a campaign); --out holds what precedes the first job")
-    p.set_defaults(handler="cellrt.bus_commands:record_main")
+    p.set_defaults(handler="cellrt.cli.bus_commands:record_main")
 
 
 def router_main(args: argparse.Namespace) -> int:
-    from cellrt.bus import run_router, terminate_on_signals
+    from cellrt.bus.session import run_router, terminate_on_signals
 
     cfg = bus_config(args, role="router")
     with terminate_on_signals() as stop:
@@ -54,7 +54,7 @@ def router_main(args: argparse.Namespace) -> int:
     return 0
 
 
-DRIVERS_GONE_S = 1.5  # below the lifeline's backstop (cellrt/lifeline.py: ORPHAN_EXIT_S)
+DRIVERS_GONE_S = 1.5  # below the lifeline's backstop (cellrt/bus/lifeline.py: ORPHAN_EXIT_S)
 
 
 def record_main(args: argparse.Namespace) -> int:
@@ -62,9 +62,9 @@ def record_main(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from cellrt.bus import Bus, terminate_on_signals
+    from cellrt.bus.session import Bus, terminate_on_signals
     from cellrt.errors import BadInput
-    from cellrt.recorder import Recorder, default_log_path
+    from cellrt.logs.recorder import Recorder, default_log_path
 
     out = Path(args.out) if args.out else default_log_path(args.cell_id)
     bus = Bus(bus_config(args, node="recorder"), args.cell_id, "recorder")
@@ -82,7 +82,7 @@ def record_main(args: argparse.Namespace) -> int:
             rec.sink.discard()  # nothing was recorded: leave no empty .part behind to block the name
             raise
         rec.start()
-        logging.getLogger("cellrt.recorder").info("recording cell %s into %s", args.cell_id, rec.sink.part)
+        logging.getLogger("cellrt.logs.recorder").info("recording cell %s into %s", args.cell_id, rec.sink.part)
         sys.stderr.flush()
         try:
             while not stop.wait(0.2):

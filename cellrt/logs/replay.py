@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from cellrt.errors import BadInput
-from cellrt.joblog import JobLog, read_log
+from cellrt.logs.joblog import JobLog, read_log
 from cellrt.twin.twinfile import TWIN_ATTACHMENT
 
 # --- inputs -------------------------------------------------------------------------------
@@ -40,7 +40,7 @@ def _load_checked(path: Path) -> tuple[Any, str]:
 
 def find_twin(log: JobLog, explicit: str | None) -> tuple[Any, str]:
     """The job's twin, verified against the hash in its metadata: (twin, where it came from)."""
-    from cellrt.logread import read_attachment
+    from cellrt.logs.logread import read_attachment
 
     assert log.job is not None
     want = log.job.twin_hash

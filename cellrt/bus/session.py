@@ -31,16 +31,17 @@ from typing import Any
 
 import zenoh
 
-from cellrt import cpu_latency, topics
 from cellrt import messages as m
+from cellrt import topics
+from cellrt.bus import cpu_latency
 
-# A Bus opens from a BusConfig: both are the bus's interface, imported from here (cellrt/busconfig.py
+# A Bus opens from a BusConfig: both are the bus's interface, imported from here (cellrt/bus/config.py
 # holds the config's parsing and checks).
-from cellrt.busconfig import BusConfig as BusConfig
-from cellrt.busconfig import default_endpoint as default_endpoint
+from cellrt.bus.config import BusConfig as BusConfig
+from cellrt.bus.config import default_endpoint as default_endpoint
 from cellrt.errors import BadInput, BusError
 
-log = logging.getLogger("cellrt.bus")
+log = logging.getLogger("cellrt.bus.session")
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 
@@ -372,9 +373,9 @@ atexit.register(_close_all)
 
 @contextmanager
 def terminate_on_signals() -> Iterator[threading.Event]:
-    """Turn SIGTERM/SIGINT/SIGHUP, and the end of the launcher's lifeline (cellrt/lifeline.py: the
+    """Turn SIGTERM/SIGINT/SIGHUP, and the end of the launcher's lifeline (cellrt/bus/lifeline.py: the
     launcher asks us to stop, or died), into a set Event so a node's main loop ends and closes its session."""
-    from cellrt import lifeline
+    from cellrt.bus import lifeline
 
     stop = threading.Event()
 
@@ -409,4 +410,4 @@ def run_router(endpoint: str, stop: threading.Event, config: BusConfig | None = 
             time.sleep(0.05)
 
 
-ROUTER_LINGER_S = 1.8  # below the lifeline's backstop (cellrt/lifeline.py: ORPHAN_EXIT_S)
+ROUTER_LINGER_S = 1.8  # below the lifeline's backstop (cellrt/bus/lifeline.py: ORPHAN_EXIT_S)

@@ -8,7 +8,7 @@ DEFAULT_PLAN = "plans/large-deformation.toml"
 
 
 def register(sub) -> None:
-    from cellrt.bus_commands import add_bus_args
+    from cellrt.cli.bus_commands import add_bus_args
 
     p = sub.add_parser("dry-run", help="run a whole job on the fake cell (separate processes, real bus)")
     p.add_argument("plan", nargs="?", default=DEFAULT_PLAN, help=f"job plan (default {DEFAULT_PLAN})")
@@ -25,7 +25,7 @@ def register(sub) -> None:
     add_campaign_args(p)
     p.add_argument("--operator-coupons", action="store_true",
                    help="campaign: ask the operator for each coupon, as on the cell (the fake world keeps its strip)")
-    p.set_defaults(handler="cellrt.job_commands:dry_run_main")
+    p.set_defaults(handler="cellrt.cli.job_commands:dry_run_main")
 
     p = sub.add_parser("resume", help="continue an interrupted job from its log, or a campaign from its folder (re-syncs before any motion)")
     p.add_argument("log", metavar="LOG", help="the interrupted job's MCAP log (.mcap or .mcap.part), or a campaign folder")
@@ -43,7 +43,7 @@ def register(sub) -> None:
     p.add_argument("--bus", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--bus-config", metavar="FILE", help="the cell's bus config (TLS, mTLS, access control; docs/security.md)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
-    p.set_defaults(handler="cellrt.job_commands:resume_main")
+    p.set_defaults(handler="cellrt.cli.job_commands:resume_main")
 
     p = sub.add_parser("fake-cell", help="the fake cell (plant + fake drivers) as processes")
     fsub = p.add_subparsers(dest="fake_command", metavar="ACTION", required=True)
@@ -52,7 +52,7 @@ def register(sub) -> None:
     up.add_argument("--plan", help="take the cell id and [fake] plant parameters from a plan")
     up.add_argument("--seed", type=int, default=0)
     up.add_argument("--speed", type=float, default=0.0)
-    up.set_defaults(handler="cellrt.job_commands:fake_cell_main")
+    up.set_defaults(handler="cellrt.cli.job_commands:fake_cell_main")
 
     p = sub.add_parser(
         "ctl", help="operator commands to a running job: pause, resume, abort, confirm (a coupon is loaded)",
@@ -63,11 +63,11 @@ def register(sub) -> None:
     p.add_argument("--job", default="", help="only this job id (default: whichever job runs on the cell)")
     p.add_argument("--reason", default="", help="recorded with the request")
     add_bus_args(p)
-    p.set_defaults(handler="cellrt.job_commands:ctl_main", cell_id=None)
+    p.set_defaults(handler="cellrt.cli.job_commands:ctl_main", cell_id=None)
 
     p = sub.add_parser("machine", help="the cycle state machine")
     p.add_argument("--draw", metavar="FILE", required=True, help="render the diagram (.png/.svg/.pdf; needs graphviz)")
-    p.set_defaults(handler="cellrt.job_commands:machine_main")
+    p.set_defaults(handler="cellrt.cli.job_commands:machine_main")
 
 
 MAX_SPEED = 1000.0
@@ -182,7 +182,7 @@ def fake_cell_main(args: argparse.Namespace) -> int:
     import tempfile
     from pathlib import Path
 
-    from cellrt.bus import default_endpoint
+    from cellrt.bus.session import default_endpoint
     from fakes.cell import up
 
     check_speed(args.speed)
@@ -197,8 +197,8 @@ def ctl_main(args: argparse.Namespace) -> int:
 
     from cellrt import messages as m
     from cellrt import topics
-    from cellrt.bus import Bus, BusError
-    from cellrt.bus_commands import bus_config
+    from cellrt.bus.session import Bus, BusError
+    from cellrt.cli.bus_commands import bus_config
     from cellrt.errors import CellrtError
     from cellrt.jobfile import operator_identity
 

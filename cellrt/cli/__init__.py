@@ -22,12 +22,12 @@ from cellrt import __version__
 
 # Modules that register subcommands; only commands that work are listed.
 _COMMAND_MODULES: tuple[str, ...] = (
-    "cellrt.bus_commands",
-    "cellrt.bench_commands",
-    "cellrt.doe_commands",
-    "cellrt.job_commands",
-    "cellrt.twin_commands",
-    "cellrt.audit_commands",
+    "cellrt.cli.bus_commands",
+    "cellrt.cli.bench_commands",
+    "cellrt.cli.doe_commands",
+    "cellrt.cli.job_commands",
+    "cellrt.cli.twin_commands",
+    "cellrt.cli.audit_commands",
     "cellrt.run_commands",
 )
 

@@ -19,7 +19,7 @@ Integrity (each failure is one line in `problems`):
 - the recorder reported no dropped samples, and its own counts add up (received = written +
   dropped);
 - CRCs: every chunk, attachment and (in a closed file) the data section match what was written
-  (`cellrt.logread`); a damaged chunk's messages are not used and the log is not whole;
+  (`cellrt.logs.logread`); a damaged chunk's messages are not used and the log is not whole;
 - the job: exactly one JobMetadata and at most one JobEnd (exactly one in a closed log); every
   message on the runtime's topics carries the job's id; the JobEnd agrees with the log (its
   outcome with the machine's last state, its cycle count with the cycle records, its final error
@@ -38,7 +38,7 @@ from typing import Any
 
 from cellrt import messages as m
 from cellrt import verdict as verdicts
-from cellrt.joblog import JobLog, read_log, stored_plan
+from cellrt.logs.joblog import JobLog, read_log, stored_plan
 from cellrt.machine import CYCLE_STATES, TERMINAL, State, check_sequence
 
 INITIAL_STATES = (State.PREFLIGHT, State.CAPTURE)

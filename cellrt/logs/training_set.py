@@ -42,7 +42,7 @@ def part_from_log(path: str | Path) -> Part:
 def part_from_logs(paths: Sequence[str | Path], name: str | None = None) -> Part:
     """One job's whole cycles from its logs in order (a resumed job continues in a new log: the
     resumed log's records of a cycle replace the interrupted one's)."""
-    from cellrt.joblog import read_log
+    from cellrt.logs.joblog import read_log
 
     logs = [read_log(p) for p in paths]
     log = logs[-1]

@@ -28,7 +28,7 @@ import threading
 
 from cellrt.errors import BadInput
 
-log = logging.getLogger("cellrt.cpu_latency")
+log = logging.getLogger("cellrt.bus.cpu_latency")
 
 DEVICE = "/dev/cpu_dma_latency"
 ENV = "CELLRT_CPU_WAKE_LATENCY_US"

@@ -38,7 +38,7 @@ def register(sub) -> None:
     p.add_argument(
         "--fake", metavar="TOML", help="take PlantParams from this file's [fake] table (--simulate)"
     )
-    p.set_defaults(handler="cellrt.doe_commands:main")
+    p.set_defaults(handler="cellrt.cli.doe_commands:main")
 
 
 def _plant_params(path: str | None):

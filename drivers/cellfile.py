@@ -117,7 +117,7 @@ class GripperSection(_S, kw_only=True):
 
 class ViconSection(_S, kw_only=True):
     host: Host
-    # How Tracker is set up to label the markers (docs/vicon.md):
+    # How Tracker is set up to label the markers (docs/drivers.md):
     #   coupon:     the whole strip (T1L..T8R, G1..G3) as one subject, `subject`;
     #   pairs:      one small rigid subject per tracker pair (T1..T8) and one for the gripper markers;
     #   unlabelled: only the gripper is a subject; the strip's markers come unlabelled and are named

@@ -5,7 +5,7 @@ capture (args: contracts.CaptureArgs, frames = K):
    strip springs back and rings; Tracker runs at 100 to 500 Hz, so a frame count would mean a
    different wait on every system);
 2. take K new frames and name the markers the way the cell file's `mode` says Tracker is set up
-   (docs/vicon.md): `coupon` (one subject for the whole strip), `pairs` (a small rigid subject per
+   (docs/drivers.md): `coupon` (one subject for the whole strip), `pairs` (a small rigid subject per
    tracker pair, T1..T8, and one for the gripper), `unlabelled` (the gripper's subject; the strip's
    markers come unlabelled and get their names from the geometry: the nearest expected position,
    from the previous capture, else the flat layout placed by the gripper's markers);

@@ -1,6 +1,6 @@
 """Does a stop reach the controller? A protocol-level job whose fake UR freezes its state stream mid-pass.
 
-The harness (also used by tests/faults/test_fault_stop_path.py): a router, the fake world and the
+The harness (also used by tests/faults/test_fault_failsafe.py): a router, the fake world and the
 protocol fakes (fakes/protocol_cell.py) are started here; `cellrt run PLAN --cell FILE` runs the job
 with the real drivers (ur_rtde, the Vicon SDK) against them. A probe on the bus watches the runtime's
 transitions; once the runtime is `delay_s` into the forward pass of cycle 1 the fake controller is

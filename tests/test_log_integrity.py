@@ -6,7 +6,9 @@ The logs are real dry runs (tests/test_audit_support.py) damaged or edited here.
 
 from __future__ import annotations
 
+import io
 import random
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +45,23 @@ def damaged(src: Path, dst: Path, edit) -> Path:
     return dst
 
 
+def _chunk_records_at(path: Path, offset: int):
+    """The chunk at `offset` as a reader without CRC checks sees it: its header fields and its
+    decompressed records, or the error that stops the read."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk
+
+    data = path.read_bytes()
+    (length,) = struct.unpack_from("<Q", data, offset + 1)
+    try:
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(data[offset + 9: offset + 9 + length])))
+        head = (chunk.message_start_time, chunk.message_end_time, chunk.uncompressed_size, chunk.uncompressed_crc)
+        return head, [repr(r) for r in breakup_chunk(chunk, validate_crc=False)]
+    except Exception as e:  # any failure to read is a change the reader sees
+        return type(e).__name__
+
+
 def test_every_single_bit_flip_in_the_data_section_is_found(log, tmp_path):
     recs = layout(log)
     data_end = next(off for off, op, _ in recs if op == Opcode.DATA_END)
@@ -57,8 +76,10 @@ def test_every_single_bit_flip_in_the_data_section_is_found(log, tmp_path):
         assert not s["integrity_ok"] and not s["complete"] and not s["crc_ok"], (pos, s["problems"])
         assert audit.verdict(s).startswith("DAMAGED"), audit.verdict(s)
         inside = [off for off, n in chunks if off + 9 <= pos < off + 9 + n]
-        if inside:
-            # The damaged chunk is named by its offset and time range, and none of it is used.
+        if inside and _chunk_records_at(bad, inside[0]) != _chunk_records_at(log, inside[0]):
+            # A flip that changed the chunk's records names the chunk by its offset and time range,
+            # and none of it is used. (A flip the decoder never reads, such as an unused bit of the
+            # zstd frame header, changes no record: the data section's CRC above is what finds it.)
             f = next(f for f in s["crc_failures"] if f["record"] == "Chunk")
             assert f["offset"] == inside[0] and f["start_ns"] <= f["end_ns"], f
     # Without the CRC checks a flip inside a message goes unnoticed: the checks are what finds it.

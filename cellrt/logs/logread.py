@@ -268,7 +268,8 @@ def iter_log(path: str | Path, state: LogState | None = None, validate_crcs: boo
                 seen += 1
                 try:
                     yield from _record(st, offset, opcode, body)
-                except (McapError, EOFError, ValueError, struct.error, IndexError, KeyError, UnicodeDecodeError) as e:
+                except (McapError, EOFError, ValueError, struct.error, IndexError, KeyError, UnicodeDecodeError,
+                        OverflowError, MemoryError) as e:
                     # A record that does not parse is damaged: outside a chunk nothing else says so.
                     st.crc_failures.append(CrcFailure(_name(opcode), offset, f"unreadable: {type(e).__name__}: {e}"))
         except _ZerosError as e:
@@ -336,7 +337,13 @@ def _chunk_records(chunk: Chunk, validate: bool) -> list[Channel | Message | Sch
 
 def _record(st: LogState, offset: int, opcode: int, body: bytes) -> Iterator[LogMessage]:
     if opcode == Opcode.CHUNK:
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+        try:
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+        except Exception as e:  # a damaged length in the header (mcap raises what Python raises)
+            start, end = struct.unpack_from("<QQ", body) if len(body) >= 16 else (None, None)
+            st.crc_failures.append(CrcFailure("Chunk", offset, f"its header does not parse: {type(e).__name__}: {e}",
+                                              start, end))
+            return
         try:
             records = _chunk_records(chunk, st.validate_crcs)
         except CRCValidationError as e:

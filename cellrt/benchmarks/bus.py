@@ -96,10 +96,6 @@ def _bare_rtt(report, n: int) -> list[float]:
                 return _ping_pong(s, 100, n)
 
 
-def _rtt(bus: Bus, size: int, n: int) -> list[float]:
-    return _ping_pong(bus.session, size, n)
-
-
 def _ping_pong(session, size: int, n: int) -> list[float]:
     got = threading.Event()
     sub = session.declare_subscriber(f"cell/{CELL}/echo/pong", lambda s: got.set())
@@ -156,7 +152,7 @@ def _through_router(report, sizes: list[tuple[str, int, int]], env: dict[str, st
             with Bus(cfg, CELL, "pinger") as bus:
                 for label, size, n in sizes:
                     report(f"bus: {label} round trips")
-                    out[label] = _rtt(bus, size, n)
+                    out[label] = _ping_pong(bus.session, size, n)
     return out
 
 
@@ -187,7 +183,7 @@ def run(report) -> dict[str, float]:
             if echo.stdout.readline().strip() != b"ready":
                 raise RuntimeError("echo peer did not start")
             report("bus: 100 B round trips, direct link")
-            direct = _rtt(bus, 100, 3000)
+            direct = _ping_pong(bus.session, 100, 3000)
     small, large = held["100 B"], held["20 kB"]
     base = free["100 B, no wake-latency request"]
     return {

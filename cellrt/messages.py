@@ -358,9 +358,44 @@ def _check_finite(obj: Any, path: str) -> None:
             _check_finite(getattr(obj, f), f"{path}.{f}")
 
 
+# Exact types that never hold a number that is not finite (bool and int are exact, never floats).
+_FINITE_LEAVES = frozenset({int, str, bool, bytes, type(None)})
+
+
+def _all_finite(obj: Any) -> bool:
+    """What `_check_finite` decides, without building a path per value: every publish runs it, and a
+    message is almost always fine, so the path is built only for one that is not."""
+    t = type(obj)
+    if t is float:
+        return math.isfinite(obj)
+    if t in _FINITE_LEAVES:
+        return True
+    if isinstance(obj, Struct):
+        for f in obj.__struct_fields__:
+            if not _all_finite(getattr(obj, f)):
+                return False
+        return True
+    if t is list:
+        for v in obj:
+            if not _all_finite(v):
+                return False
+        return True
+    if t is dict:
+        for v in obj.values():
+            if not _all_finite(v):
+                return False
+        return True
+    try:  # numpy values, subclasses: the full check
+        _check_finite(obj, "")
+    except BadInput:
+        return False
+    return True
+
+
 def encode(msg: Message) -> bytes:
     """JSON bytes of a message; refuses non-finite numbers."""
-    _check_finite(msg, type(msg).__name__)
+    if not _all_finite(msg):
+        _check_finite(msg, type(msg).__name__)  # raises, naming the field
     return _encoder.encode(msg)
 
 

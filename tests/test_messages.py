@@ -67,6 +67,36 @@ def test_nan_never_travels():
         m.decode(data, m.Toolpath)
 
 
+class _Ratio(float):
+    pass
+
+
+def _refused(value) -> bool:
+    try:
+        m._check_finite(value, "x")
+    except BadInput:
+        return True
+    return False
+
+
+def test_the_fast_finite_check_decides_as_the_full_one():
+    import numpy as np
+
+    values = [
+        1.0, math.nan, -math.inf, 3, True, None, "nan", b"inf", _Ratio(2.0), _Ratio(math.nan),
+        [0.0, [1.0, math.inf]], {"a": 1.0, "b": {"c": math.nan}}, {"a": [1, 2]}, (math.nan,),
+        np.float64(math.nan), np.float32(1.5), np.int64(4), np.array([1.0, np.nan]), np.array([[1.0, 2.0]]),
+        np.array(math.inf),
+        SAMPLES["Toolpath"], msgspec.structs.replace(SAMPLES["Toolpath"], z_mm=[0.0] * 19 + [math.inf]),
+        {"tp": [SAMPLES["Toolpath"], msgspec.structs.replace(SAMPLES["Toolpath"], y_mm=[math.nan] * 20)]},
+    ]
+    for v in values:
+        assert m._all_finite(v) == (not _refused(v)), v
+    assert sum(map(_refused, values)) == 10  # the cases above do exercise both answers
+    for name, msg in SAMPLES.items():
+        assert m._all_finite(msg), name
+
+
 def test_command_action_and_reply_status_are_checked():
     with pytest.raises(BadInput):
         m.validate(msgspec.structs.replace(SAMPLES["Command"], action="Run Toolpath!"))

@@ -201,4 +201,4 @@ def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
         recorder_mod.McapSink = real
     for i in range(20):
         rec._on_sample(Received(key=f"cell/{CELL}/test/x", type_name="Heartbeat", payload=b"y" * 1000, recv_ns=i))
-    assert rec._queue.qsize() == 10 and rec.counts.dropped == 10 and rec.counts.received == 20
+    assert rec.queue_depth == 10 and rec.counts.dropped == 10 and rec.counts.received == 20

@@ -26,8 +26,7 @@ import time
 import weakref
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -48,14 +47,19 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 _open_sessions: weakref.WeakSet[Bus] = weakref.WeakSet()
 
 
-@dataclass(frozen=True)
-class Received:
-    """One sample as it arrived: key, the type name it claimed, raw JSON payload, times."""
+class Received(NamedTuple):
+    """One sample as it arrived: key, the type name it claimed, raw JSON payload, times.
+
+    A NamedTuple: immutable, and about six times cheaper to make than a frozen dataclass; one is made
+    per sample on zenoh's receive thread, the recorder's hot path."""
 
     key: str
     type_name: str
     payload: bytes
     recv_ns: int
+
+
+_LIMITS_CACHED = 4096  # keys whose size limit a subscriber remembers
 
 
 class Bus:
@@ -143,9 +147,16 @@ class Bus:
     def subscribe_raw(self, key: str, callback: Callable[[Received], None]) -> zenoh.Subscriber:
         """Every sample under `key`, undecoded (the recorder wants the bytes as they came)."""
 
+        limits: dict[str, int] = {}  # size limit per key seen: a table scan once per key, not per sample
+
         def on_sample(sample: zenoh.Sample) -> None:
             k = str(sample.key_expr)
-            size, limit = len(sample.payload), topics.max_bytes_for_key(k)
+            limit = limits.get(k)
+            if limit is None:
+                limit = topics.max_bytes_for_key(k)
+                if len(limits) < _LIMITS_CACHED:  # bounded: a flood of new keys must not grow it without end
+                    limits[k] = limit
+            size = len(sample.payload)
             if size > limit:  # refused before it is copied or decoded: one huge sample cannot take our memory
                 self.oversize += 1
                 now = time.monotonic()
@@ -156,14 +167,8 @@ class Bus:
                 return
             att = sample.attachment
             try:
-                callback(
-                    Received(
-                        key=k,
-                        type_name=att.to_bytes().decode(errors="replace") if att is not None else "",
-                        payload=sample.payload.to_bytes(),
-                        recv_ns=time.time_ns(),
-                    )
-                )
+                callback(Received(k, att.to_bytes().decode(errors="replace") if att is not None else "",
+                                  sample.payload.to_bytes(), time.time_ns()))
             except Exception:  # zenoh would print and swallow it; log it with our name instead
                 log.exception("subscriber callback on %s failed", key)
 

@@ -39,12 +39,12 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import json
 import logging
 import os
-import queue
 import re
 import threading
 import time
@@ -69,6 +69,10 @@ _GENERIC_SCHEMA = json.dumps({"type": "object", "title": "unknown", "description
 # Types that get a Foxglove view (cellrt.logs.foxglove.FoxgloveMapper) or attach the twin (JobMetadata).
 _FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpdate", "JobEnd", "Snapshot", "JobMetadata",
                              "OperatorEvent"})
+# Types whose samples do more than become a message in the log (metadata records, attachments, views).
+_SLOW_TYPES = _FOXGLOVE_TYPES | {"CycleRecord"}
+# Samples the writer takes per look at the clock: about 5 ms of writing, well inside the flush period.
+_BATCH = 256
 
 
 # A job id that may name a file: no separators, no leading dot (cellrt.plan's Name, longer).
@@ -109,7 +113,8 @@ class McapSink:
         self._writer.start(profile="", library=f"cellrt {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
-        self._seq: dict[int, int] = {}
+        # Per (key, type): [channel id, next sequence number], so a message costs one dict lookup.
+        self._lanes: dict[tuple[str, str], list[int]] = {}
         self.flush_period_s = flush_period_s
         self._last_flush = time.monotonic()
         self.written = 0
@@ -139,18 +144,19 @@ class McapSink:
         return cid
 
     def write(self, key: str, type_name: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        cid = self.channel_id(key, type_name)
-        seq = self._seq.get(cid, 0)
-        self._seq[cid] = seq + 1
-        self._writer.add_message(
-            channel_id=cid,
-            log_time=log_time_ns,
-            data=payload,
-            publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns,
-            sequence=seq,
-        )
-        self.written += 1
+        self.add(key, type_name, payload, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns)
         self.maybe_flush()
+
+    def add(self, key: str, type_name: str, payload: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """`write` without the flush-period check: the recorder's writer checks the clock once per
+        batch of samples instead (cellrt.logs.recorder.Recorder._drain)."""
+        lane = self._lanes.get((key, type_name))
+        if lane is None:
+            lane = self._lanes[(key, type_name)] = [self.channel_id(key, type_name), 0]
+        seq = lane[1]
+        lane[1] = seq + 1
+        self._writer.add_message(lane[0], log_time_ns, payload, publish_time_ns, seq)
+        self.written += 1
 
     def maybe_flush(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -242,14 +248,19 @@ class Recorder:
         self._sink_start = RecorderCounts()  # the counts when the current file was opened
         self._taken = 0  # samples the writer has taken off the queue, all files together
         self.logs: list[Path] = []  # files closed so far (split mode)
-        self._queue: queue.Queue[Received | None] = queue.Queue(maxsize=queue_max)
+        # The queue between the zenoh callback and the writer: a deque (append and popleft are atomic and
+        # cost no lock), bounded here in samples and bytes; the writer is woken only when it waits idle.
+        self._queue: collections.deque[Received | None] = collections.deque()
+        self._queue_max = queue_max
+        self._wake = threading.Event()
+        self._writer_idle = False
         self._stats_period_s = stats_period_s
         self._thread = threading.Thread(target=self._drain, name="recorder-writer", daemon=True)
         self._stats_key = topics.RECORDER_STATS.key(bus.cell_id)
         self._drop_logged = 0.0
         self._error: BaseException | None = None
         self._queue_max_bytes = queue_max_bytes
-        self._queued_bytes = 0
+        self._queued_bytes = 0  # bytes in the queue: the callback adds, the writer takes off per batch
         self._bytes_lock = threading.Lock()
         self._token: Any = None
         self._written_through_ns = 0
@@ -318,26 +329,43 @@ class Recorder:
         except Exception as e:  # the view is optional; the data is not
             log.warning("no Foxglove view: %s", e)
 
+    @property
+    def queue_depth(self) -> int:
+        """Samples received and not yet taken by the writer."""
+        return len(self._queue)
+
     def _on_sample(self, r: Received) -> None:
+        # The zenoh thread's whole share of a sample: count it, queue it (or drop it when the queue is
+        # full in samples or bytes), and wake the writer only if it is waiting for work.
         self.counts.received += 1
         size = len(r.payload)
         with self._bytes_lock:
-            room = self._queued_bytes + size <= self._queue_max_bytes
+            room = len(self._queue) < self._queue_max and self._queued_bytes + size <= self._queue_max_bytes
             if room:
                 self._queued_bytes += size
-        try:
-            if not room:
-                raise queue.Full
-            self._queue.put_nowait(r)
-        except queue.Full:
-            if room:
-                with self._bytes_lock:
-                    self._queued_bytes -= size
+                self._queue.append(r)
+        if not room:
             self.counts.dropped += 1
             now = time.monotonic()
             if now - self._drop_logged > 1.0:
                 self._drop_logged = now
                 log.error("recorder queue full: %d samples dropped so far", self.counts.dropped)
+        elif self._writer_idle:
+            self._wake.set()
+
+    def _take(self, idle_wait_s: float) -> Received | None | bool:
+        """The next queued sample, None at the end, or False when none came within `idle_wait_s`."""
+        q = self._queue
+        if not q:
+            # Idle flag first, then look again: a sample appended after the look sees the flag and wakes us.
+            self._writer_idle = True
+            self._wake.clear()
+            if not q:
+                self._wake.wait(idle_wait_s)
+            self._writer_idle = False
+            if not q:
+                return False
+        return q.popleft()
 
     def _handle_special(self, r: Received) -> None:
         """Job metadata and completed cycles also become MCAP metadata records (and attachments)."""
@@ -391,32 +419,34 @@ class Recorder:
 
     def _drain(self) -> None:
         next_stats = time.monotonic() + self._stats_period_s
+        q = self._queue
         try:
             while True:
-                try:
-                    r = self._queue.get(timeout=0.05)
-                except queue.Empty:
-                    r = False  # type: ignore[assignment]
+                r = self._take(0.05)
                 if r is None:
                     break
-                if r:
-                    with self._bytes_lock:
-                        self._queued_bytes -= len(r.payload)
-                    if self.split_dir is not None and r.type_name == "JobMetadata":
-                        self._rotate(r)
-                    self._taken += 1
-                    self.sink.write(r.key, r.type_name or self._type_of(r.key), r.payload, r.recv_ns, _stamp(r))
-                    self.counts.written += 1
-                    if r.type_name in ("JobMetadata", "CycleRecord"):
-                        self._handle_special(r)
-                    self._foxglove_extras(r)
-                    if r.key == self._runtime_transition:
-                        # The job's record up to this transition is in the file (the OS has it): say so at once.
-                        self.sink.maybe_flush(force=True)
-                        self._written_through_ns = max(self._written_through_ns, _stamp(r))
-                        self._publish_stats()
-                else:
+                if r is False:
                     self.sink.maybe_flush()
+                else:
+                    # A batch: up to _BATCH samples already queued, with the clock, the flush period and
+                    # the byte count looked at once per batch rather than once per sample.
+                    nbytes = n = 0
+                    end = False
+                    while True:
+                        nbytes += len(r.payload)
+                        self._write_one(r)
+                        n += 1
+                        if n >= _BATCH or not q:
+                            break
+                        r = q.popleft()
+                        if r is None:
+                            end = True
+                            break
+                    with self._bytes_lock:
+                        self._queued_bytes -= nbytes
+                    self.sink.maybe_flush()
+                    if end:
+                        break
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self._stats_period_s
                     self._publish_stats()
@@ -424,6 +454,27 @@ class Recorder:
             self._error = e
             log.exception("recorder writer failed")
             self._writer_failed(e)
+
+    def _write_one(self, r: Received) -> None:
+        """One sample into the log; the few kinds that do more (job metadata, cycle records, the runtime's
+        transitions, the Foxglove views) take the slow path after it."""
+        type_name = r.type_name
+        slow = type_name in _SLOW_TYPES or r.key == self._runtime_transition
+        if slow and self.split_dir is not None and type_name == "JobMetadata":
+            self._rotate(r)
+        self._taken += 1
+        self.sink.add(r.key, type_name or self._type_of(r.key), r.payload, r.recv_ns, _stamp(r))
+        self.counts.written += 1
+        if not slow:
+            return
+        if type_name in ("JobMetadata", "CycleRecord"):
+            self._handle_special(r)
+        self._foxglove_extras(r)
+        if r.key == self._runtime_transition:
+            # The job's record up to this transition is in the file (the OS has it): say so at once.
+            self.sink.maybe_flush(force=True)
+            self._written_through_ns = max(self._written_through_ns, _stamp(r))
+            self._publish_stats()
 
     def _writer_failed(self, e: BaseException) -> None:
         """Nothing reaches the log any more: withdraw the token (no job may move on it) and say why."""
@@ -486,7 +537,7 @@ class Recorder:
         try:
             self.bus.publish(
                 self._stats_key,
-                m.RecorderStats(received=c.received, written=c.written, dropped=c.dropped, queue_depth=self._queue.qsize(),
+                m.RecorderStats(received=c.received, written=c.written, dropped=c.dropped, queue_depth=len(self._queue),
                                 writing=self.healthy and not failure, written_through_ns=self._written_through_ns,
                                 oversize=self.bus.oversize, detail=failure),
             )
@@ -501,7 +552,8 @@ class Recorder:
         """Stop listening, write what is queued, close the file under its final name."""
         oversize = self.bus.oversize
         self.bus.close()  # no more samples arrive after this
-        self._queue.put(None)
+        self._queue.append(None)
+        self._wake.set()
         self._thread.join(timeout=timeout_s)
         if self._error is not None:
             # The writer failed: finishing the file would fail the same way. Keep what is on disk (a cut-off
@@ -536,16 +588,19 @@ def _decoded(r: Received, cls: type[m.Message]) -> Any:
 
 def _stamp(r: Received) -> int:
     """The publisher's stamp_ns as the MCAP publish time, when the payload has one near the front."""
-    head = r.payload[:40]
-    i = head.find(b'"stamp_ns":')
+    p = r.payload
+    i = p.find(b'"stamp_ns":', 0, _STAMP_HEAD)  # searched in place: no copy of the head per sample
     if i < 0:
         return r.recv_ns
     j = i + len(b'"stamp_ns":')
-    k = head.find(b",", j)
+    k = p.find(b",", j, _STAMP_HEAD)
     try:
-        return int(head[j:k] if k > j else head[j:].rstrip(b"}"))
+        return int(p[j:k] if k > j else p[j:_STAMP_HEAD].rstrip(b"}"))
     except ValueError:  # not a stamp we wrote: the arrival time will do
         return r.recv_ns
+
+
+_STAMP_HEAD = 40  # how far into a payload stamp_ns is looked for (messages put it first)
 
 
 def new_job_id(name: str, now: float | None = None) -> str:

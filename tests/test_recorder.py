@@ -202,3 +202,64 @@ def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
     for i in range(20):
         rec._on_sample(Received(key=f"cell/{CELL}/test/x", type_name="Heartbeat", payload=b"y" * 1000, recv_ns=i))
     assert rec.queue_depth == 10 and rec.counts.dropped == 10 and rec.counts.received == 20
+
+
+def test_the_queue_is_bounded_in_samples():
+    from types import SimpleNamespace
+
+    from cellrt.bus.session import Received
+    from cellrt.logs.recorder import Recorder
+
+    class NoSink:
+        def __init__(self, *a, **k):
+            pass
+
+    import cellrt.logs.recorder as recorder_mod
+
+    real = recorder_mod.McapSink
+    recorder_mod.McapSink = NoSink  # the queue alone: no file, no writer thread
+    try:
+        rec = Recorder(SimpleNamespace(cell_id=CELL), "unused.mcap", queue_max=5)
+    finally:
+        recorder_mod.McapSink = real
+    for i in range(8):
+        rec._on_sample(Received(f"cell/{CELL}/test/x", "Heartbeat", b"{}", i))
+    assert rec.queue_depth == 5 and rec.counts.dropped == 3 and rec.counts.received == 8
+
+
+def test_the_writer_takes_a_backlog_in_batches_and_loses_nothing(tmp_path):
+    """A backlog several batches long (queued before the writer runs): every sample in the log, in order,
+    with its channel's sequence numbers, and the queue's byte count back to zero."""
+    from cellrt.bus.session import Received
+    from cellrt.logs.recorder import _BATCH, Recorder
+
+    class StubBus:  # no bus: the samples go straight to the recorder's callback
+        cell_id = CELL
+        oversize = 0
+
+        def publish(self, key, msg):
+            pass
+
+        def close(self):
+            pass
+
+    n = 3 * _BATCH + 7
+    rec = Recorder(StubBus(), tmp_path / "x.mcap")
+    rec._opened()
+    keys = [f"cell/{CELL}/test/a", f"cell/{CELL}/test/b"]
+    for i in range(n):
+        rec._on_sample(Received(keys[i % 2], "Heartbeat", m.encode(m.Heartbeat(node="t", seq=i, stamp_ns=10 + i)), 1000 + i))
+    assert rec.queue_depth == n
+    rec._queue.append(None)  # the end, as stop() marks it
+    rec._drain()
+    assert rec._error is None and rec.queue_depth == 0 and rec._queued_bytes == 0
+    assert rec.counts.written == n and rec.counts.dropped == 0
+    path = rec._closing()
+    msgs, st = read(path)
+    beats = [x for x in msgs if x.type_name == "Heartbeat"]
+    assert [json.loads(x.data)["seq"] for x in beats] == list(range(n))
+    assert [x.log_time_ns for x in beats] == [1000 + i for i in range(n)]
+    assert [x.publish_time_ns for x in beats] == [10 + i for i in range(n)]  # the publisher's stamp_ns
+    for k in keys:
+        assert [x.sequence for x in beats if x.topic == k] == list(range(len([x for x in beats if x.topic == k])))
+    assert dict(st.metadata)["recorder_end"]["written"] == str(n)

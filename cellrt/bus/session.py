@@ -156,7 +156,8 @@ class Bus:
                 limit = topics.max_bytes_for_key(k)
                 if len(limits) < _LIMITS_CACHED:  # bounded: a flood of new keys must not grow it without end
                     limits[k] = limit
-            size = len(sample.payload)
+            payload = sample.payload  # each access of sample.payload makes a new wrapper: one for both uses
+            size = len(payload)
             if size > limit:  # refused before it is copied or decoded: one huge sample cannot take our memory
                 self.oversize += 1
                 now = time.monotonic()
@@ -168,7 +169,7 @@ class Bus:
             att = sample.attachment
             try:
                 callback(Received(k, att.to_bytes().decode(errors="replace") if att is not None else "",
-                                  sample.payload.to_bytes(), time.time_ns()))
+                                  payload.to_bytes(), time.time_ns()))
             except Exception:  # zenoh would print and swallow it; log it with our name instead
                 log.exception("subscriber callback on %s failed", key)
 

@@ -58,6 +58,7 @@ from mcap.writer import CompressionType, Writer
 from cellrt import __version__, topics
 from cellrt import messages as m
 from cellrt.bus.session import Bus, Received
+from cellrt.logs.mcap_append import MessageAppender
 
 log = logging.getLogger("cellrt.logs.recorder")
 
@@ -111,6 +112,7 @@ class McapSink:
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
                               enable_data_crcs=True)
         self._writer.start(profile="", library=f"cellrt {__version__}")
+        self._append = MessageAppender(self._writer).add  # add_message's bytes, at a fraction of its cost
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         # Per (key, type): [channel id, next sequence number], so a message costs one dict lookup.
@@ -155,7 +157,7 @@ class McapSink:
             lane = self._lanes[(key, type_name)] = [self.channel_id(key, type_name), 0]
         seq = lane[1]
         lane[1] = seq + 1
-        self._writer.add_message(lane[0], log_time_ns, payload, publish_time_ns, seq)
+        self._append(lane[0], log_time_ns, payload, publish_time_ns, seq)
         self.written += 1
 
     def maybe_flush(self, force: bool = False) -> None:

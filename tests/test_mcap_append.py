@@ -27,6 +27,8 @@ def _write(fast: bool, seed: int, chunk_size: int) -> bytes:
             channels.append(w.register_channel(topic=f"t{i}", message_encoding="json", schema_id=sid))
         cid = rnd.choice(channels)
         t += rnd.randint(-500, 2000)  # log times out of order now and then
+        if i % 700 == 2:
+            t -= 5000  # below the file's and the open chunk's first message: their start times move
         data = bytes(rnd.getrandbits(8) for _ in range(rnd.choice((0, 1, 30, 200, 5000))))
         add(cid, t, data, t - rnd.randint(0, 100), seq.get(cid, 0))
         seq[cid] = seq.get(cid, 0) + 1

@@ -72,7 +72,7 @@ _FOXGLOVE_TYPES = frozenset({"MarkerFrame", "StateTransition", "Fault", "RlsUpda
                              "OperatorEvent"})
 # Types whose samples do more than become a message in the log (metadata records, attachments, views).
 _SLOW_TYPES = _FOXGLOVE_TYPES | {"CycleRecord"}
-# Samples the writer takes per look at the clock: about 5 ms of writing, well inside the flush period.
+# Samples the writer takes per look at the clock: a few ms of writing, well inside the flush period.
 _BATCH = 256
 
 

@@ -208,13 +208,14 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
     return "\n".join(lines)
 
 
-# The planning methods a battery compares: the plan as shipped, and the paper's method (aim at the
-# target, RLS of the whole B on the paper's triggers with P0 = p0 I, the toolpath as the twin's
-# input, no change bound, no stop short of the tolerance) on the same plan otherwise.
+# The planning methods a battery compares: the plan as shipped, and the paper's method (the twin
+# trained on the paper's DOE, aim at the target, RLS of the whole B on the paper's triggers with
+# P0 = p0 I, the toolpath as the twin's input, no change bound, no stop short of the tolerance) on
+# the same plan otherwise.
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
     "paper": {
-        "job": {"stop_without_gain_mm": None},
+        "job": {"stop_without_gain_mm": None, "twin": "twins/paper-doe.twin.npz"},
         "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None, "r": 1e-5},
         "adaptation": {"error_trigger_mm": 3.0, "stagnation_mm": 3.0, "forgetting": 0.9, "exclude_h2": None,
                        "mode": None},

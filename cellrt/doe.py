@@ -181,8 +181,9 @@ def lhs_sequences(
 class Design:
     seed: int
     base: tuple[BasePath, ...]
-    index: np.ndarray  # (parts, cycles) int
+    index: np.ndarray  # (parts, cycles) int (-1: no base path, a coverage design)
     toolpaths_mm: np.ndarray  # (parts, cycles, 20)
+    kind: Literal["paper", "coverage"] = "paper"
 
     @property
     def parts(self) -> int:
@@ -203,6 +204,59 @@ def design(seed: int = 0, n_parts: int = N_PARTS, n_cycles: int = N_CYCLES) -> D
     return Design(seed, base, idx, paths[idx])
 
 
+# --- the coverage design: where the planner goes ---------------------------------------------
+
+# The shipped forming plans' planner limits (plans/*-deformation.toml, [mpc] and [envelope]): the
+# coefficient box on T0..T4, the envelope, and g2's end margin.
+COVERAGE_COEFF_MIN_MM = (-30.0, -30.0, -8.0, -1.0, -0.5)
+COVERAGE_COEFF_MAX_MM = (30.0, 30.0, 8.0, 1.0, 0.5)
+COVERAGE_Z_MM = (-45.0, 0.5)
+COVERAGE_END_MARGIN_MM = 0.5
+COVERAGE_DEPTH_MM = (5.0, 45.0)
+COVERAGE_PARTS = 160
+
+
+def coverage_toolpath(rng: np.random.Generator, max_depth_mm: float, tries: int = 100_000) -> np.ndarray:
+    """One toolpath (20 points) the planner could plan: T1..T4 uniform in the box, T0 so that it
+    starts at z = 0 (h2), ending at least the margin below its start (g2), inside the envelope,
+    no deeper than `max_depth_mm`."""
+    from cellrt.twin import chebyshev
+
+    lo, hi = np.asarray(COVERAGE_COEFF_MIN_MM), np.asarray(COVERAGE_COEFF_MAX_MM)
+    start = chebyshev.start_row()
+    for _ in range(tries):
+        c = rng.uniform(lo, hi)
+        c[0] = -float(start[1:] @ c[1:])
+        if not lo[0] <= c[0] <= hi[0]:
+            continue
+        z = chebyshev.evaluate(c)
+        if z[-1] > -COVERAGE_END_MARGIN_MM or z.min() < COVERAGE_Z_MM[0] or z.max() > COVERAGE_Z_MM[1]:
+            continue
+        if -z.min() <= max_depth_mm:
+            return z
+    raise RuntimeError(f"no admissible toolpath no deeper than {max_depth_mm:.1f} mm after {tries} draws")
+
+
+def coverage_design(seed: int = 0, n_parts: int = COVERAGE_PARTS, n_cycles: int = N_CYCLES) -> Design:
+    """A DOE of the toolpaths the forming planner makes, not the paper's single-mode curves: every
+    Chebyshev term varied on its own across the planner's whole box (the paper's DOE keeps |T3|, |T4|
+    < 0.5 mm and moves the terms together, so a twin trained on it extrapolates along exactly the
+    directions an MPC leans on). Every cycle's depth is capped at a draw in 5..45 mm; on every other
+    part the cap shrinks by 0.6 per cycle (a job's passes get shallower as it nears its target)."""
+    if seed < 0:
+        raise BadInput("--seed", f"must be >= 0, got {seed}")
+    if n_parts < 1 or n_cycles < 1:
+        raise BadInput("doe", f"parts and cycles must be >= 1, got {n_parts}, {n_cycles}")
+    rng = np.random.default_rng([seed, 0xC0F])
+    paths = np.empty((n_parts, n_cycles, len(y_grid())))
+    for j in range(n_parts):
+        shrink = j % 2 == 1
+        for k in range(n_cycles):
+            cap = rng.uniform(*COVERAGE_DEPTH_MM) * (0.6**k if shrink else 1.0)
+            paths[j, k] = coverage_toolpath(rng, max(cap, 3.0))
+    return Design(seed, (), np.full((n_parts, n_cycles), -1, dtype=np.int64), paths, "coverage")
+
+
 # --- the plan -------------------------------------------------------------------------------
 
 
@@ -217,13 +271,23 @@ def _arr(vs: Sequence[float]) -> str:
 
 def to_toml(d: Design) -> str:
     """The design as a plan (schema in the module doc)."""
+    if d.kind == "coverage":
+        head = [
+            "# A coverage design of experiments, written by `cellrt doe --design coverage` (cellrt/doe.py):",
+            f"# {d.parts} sequences of {d.cycles} toolpaths the forming planner could plan (every Chebyshev term",
+            "# varied across the shipped plans' box, downward, inside their envelope).",
+        ]
+    else:
+        head = [
+            "# The paper's design of experiments, written by `cellrt doe` (cellrt/doe.py documents the schema).",
+            f"# {len(d.base)} base toolpaths z(y) = A sin(2 pi f y + phi) + T y - A sin(phi), y in [0, 1] -> 0..120 mm;",
+            f"# {d.parts} sequences of {d.cycles}, Latin hypercube over the base paths per cycle slot.",
+        ]
     lines = [
-        "# The paper's design of experiments, written by `cellrt doe` (cellrt/doe.py documents the schema).",
-        f"# {len(d.base)} base toolpaths z(y) = A sin(2 pi f y + phi) + T y - A sin(phi), y in [0, 1] -> 0..120 mm;",
-        f"# {d.parts} sequences of {d.cycles}, Latin hypercube over the base paths per cycle slot.",
+        *head,
         "",
         "[job]",
-        'name = "doe"',
+        f'name = "{"doe-coverage" if d.kind == "coverage" else "doe"}"',
         'kind = "sequence"',
         f"max_cycles = {d.cycles}",
         "",
@@ -238,6 +302,7 @@ def to_toml(d: Design) -> str:
         "flat_limit_mm = 2.0",
         "",
         "[doe]",
+        *([f'design = "{d.kind}"'] if d.kind != "paper" else []),
         f"seed = {d.seed}",
         f"parts = {d.parts}",
         f"cycles = {d.cycles}",
@@ -261,7 +326,7 @@ def to_toml(d: Design) -> str:
             "",
             "[[sequence]]",
             f"part = {j}",
-            f"base = [{', '.join(str(int(i)) for i in d.index[j])}]",
+            *([f"base = [{', '.join(str(int(i)) for i in d.index[j])}]"] if d.base else []),
             f"toolpaths_mm = [\n  {rows},\n]",
         ]
     return "\n".join(lines) + "\n"
@@ -314,7 +379,7 @@ def simulate(d: Design, params: PlantParams | None = None, frames: int = 10) -> 
         "X_true": x_true,
         "U": d.toolpaths_mm.copy(),
         "base_index": d.index.copy(),
-        "base_params": np.array([[b.A, b.f, b.phi, b.T] for b in d.base]),
+        "base_params": np.array([[b.A, b.f, b.phi, b.T] for b in d.base], dtype=float).reshape(len(d.base), 4),
         "base_direction": np.array([-1 if b.direction == "down" else 1 for b in d.base], dtype=np.int64),
         "y_mm": y_grid().copy(),
         "tracker_y_mm": np.asarray(geometry.TRACKER_Y_MM),

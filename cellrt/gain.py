@@ -43,6 +43,8 @@ class GainEstimate:
     hi: float = 3.0
     threshold_prior_mm: float = 0.0
     forgetting: float = 0.7
+    gain_sigma: float | None = None  # the gain's prior spread around 1 (None: no prior)
+    threshold_sigma_mm: float = THRESHOLD_SIGMA_MM
     samples: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)  # (D, dp, dm)
     gain: float = 1.0
     threshold_mm: float = 0.0
@@ -76,10 +78,14 @@ class GainEstimate:
         mm = (dm * dm).sum(axis=1)
         num = (w * alpha * pm).sum(axis=1)
         den = (w * alpha * alpha * pp).sum(axis=1)
+        # With a prior g ~ N(1, gain_sigma^2) the closed form is the regularised one.
+        k = 0.0 if self.gain_sigma is None else (SCATTER_MM / self.gain_sigma) ** 2
         with np.errstate(divide="ignore", invalid="ignore"):
-            g = np.where(den > 1e-12, num / den, 1.0)
+            g = np.where(den + k > 1e-12, (num + k) / (den + k), 1.0)
         g = np.clip(g, self.lo, self.hi)
         resid = (w * (mm - 2.0 * g[:, None] * alpha * pm + (g[:, None] * alpha) ** 2 * pp)).sum(axis=1)
-        cost = resid / SCATTER_MM**2 + ((T_GRID_MM - self.threshold_prior_mm) / THRESHOLD_SIGMA_MM) ** 2
+        cost = resid / SCATTER_MM**2 + ((T_GRID_MM - self.threshold_prior_mm) / self.threshold_sigma_mm) ** 2
+        if self.gain_sigma is not None:
+            cost = cost + ((g - 1.0) / self.gain_sigma) ** 2
         i = int(np.argmin(cost))
         return float(g[i]), float(T_GRID_MM[i])

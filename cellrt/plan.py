@@ -76,6 +76,14 @@ class AdaptationSection(_S, kw_only=True):
     mode: Literal["rls", "gain"] = "rls"
     gain_min: Annotated[float, Meta(gt=0, le=100)] = 0.3
     gain_max: Annotated[float, Meta(gt=0, le=100)] = 3.0
+    # How far the gain may be from the twin's (1) before the data must say so (None: no prior). A
+    # coupon of another lot differs mostly in its yield, which moves the forming threshold, not the
+    # gain beyond it: one cycle cannot tell the two apart, and a low gain read from a shallow move
+    # that barely formed makes the next, deeper move overshoot.
+    gain_sigma: Annotated[float, Meta(gt=0, le=100)] | None = None
+    threshold_sigma_mm: Annotated[float, Meta(gt=0, le=100)] = 2.0  # the threshold prior's spread (mode "gain")
+    # Recency weight per cycle of the gain-and-threshold fit: the threshold rises as the strip hardens.
+    gain_forgetting: Annotated[float, Meta(gt=0, le=1)] = 0.7
 
 
 class MpcSection(_S, kw_only=True):

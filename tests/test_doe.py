@@ -138,3 +138,46 @@ def test_simulated_set_is_tens_of_mm_and_low_rank(design: doe.Design) -> None:
     early = [inc[j, 0] for j in range(80) if design.base[design.index[j, 0]].direction == "down"]
     late = [inc[j, 5] for j in range(80) if design.base[design.index[j, 5]].direction == "down"]
     assert np.mean(late) > 0.6 * np.mean(early)  # less negative
+
+
+def test_the_coverage_design_is_what_the_forming_planner_can_plan() -> None:
+    from cellrt import plan as planlib
+    from cellrt.battery import admissible_coeffs
+    from cellrt.twin import chebyshev
+
+    d = doe.coverage_design(0, n_parts=12)
+    assert d.toolpaths_mm.shape == (12, 6, 20) and d.kind == "coverage" and d.base == ()
+    assert np.array_equal(doe.coverage_design(0, n_parts=12).toolpaths_mm, d.toolpaths_mm)
+    assert not np.array_equal(doe.coverage_design(1, n_parts=12).toolpaths_mm, d.toolpaths_mm)
+    plan = planlib.load(Path(__file__).resolve().parent.parent / "plans" / "large-deformation.toml")
+    c = chebyshev.fit(d.toolpaths_mm)
+    # Every toolpath is one the planner could make: starts at 0, ends below, in its box and envelope,
+    assert all(admissible_coeffs(ci, plan) for ci in c.reshape(-1, 5))
+    # and the shape terms span the box (the paper's DOE keeps |T3|, |T4| < 0.5 mm).
+    assert np.abs(c[..., 3]).max() > 0.8 and np.abs(c[..., 4]).max() > 0.4
+    depth = -d.toolpaths_mm.min(axis=-1)
+    assert depth.min() < 10.0 and depth.max() > 30.0
+    # Every other part's passes get shallower (the depth cap shrinks by 0.6 per cycle).
+    assert depth[1::2, -1].mean() < depth[0::2, -1].mean()
+
+
+def test_the_coverage_plan_reads_back_as_a_sequence_plan(tmp_path: Path) -> None:
+    from cellrt import plan as planlib
+
+    out = tmp_path / "cov.toml"
+    assert cli.main(["doe", "--design", "coverage", "--parts", "3", "--out", str(out)]) == 0
+    raw = tomllib.loads(out.read_text())
+    assert raw["doe"]["design"] == "coverage" and "base_params" not in raw["doe"]
+    plan = planlib.load(out)
+    assert plan.job.kind == "sequence" and len(plan.sequence) == 3 and plan.sequence[0].base == []
+    u = np.array([p.toolpaths_mm for p in plan.sequence])
+    np.testing.assert_allclose(u, doe.coverage_design(0, 3).toolpaths_mm, atol=0.5e-4 + 1e-12)
+    assert plan.envelope.z_min_mm <= u.min() and u.max() <= plan.envelope.z_max_mm
+
+
+def test_the_shipped_coverage_plan_is_the_design() -> None:
+    from cellrt import plan as planlib
+
+    plan = planlib.load(Path(__file__).resolve().parent.parent / "plans" / "doe-coverage.toml")
+    u = np.array([p.toolpaths_mm for p in plan.sequence])
+    np.testing.assert_allclose(u, doe.coverage_design(0).toolpaths_mm, atol=0.5e-4 + 1e-12)

@@ -111,9 +111,11 @@ def test_replay_reproduces_the_papers_method(tmp_path, capsys) -> None:
     import sys
 
     text = (ROOT / "plans" / "large-deformation.toml").read_text()
-    text = text.replace('twin = "twins/default.twin.npz"', f'twin = "{ROOT / "plans" / "twins" / "default.twin.npz"}"')
+    # The paper's method on the paper's twin (trained on its DOE, the raw toolpath as input).
+    text = text.replace('twin = "twins/default.twin.npz"', f'twin = "{ROOT / "plans" / "twins" / "paper-doe.twin.npz"}"')
     text = text.replace('method = "safe"', 'method = "paper"').replace("exclude_h2 = true", "exclude_h2 = false")
-    text = text.replace('mode = "gain"', 'mode = "rls"').replace("threshold_mm = 7.0", "")
+    text = text.replace('mode = "gain"', 'mode = "rls"').replace("threshold_mm = 8.0", "")
+    assert "threshold_mm = " not in text
     text = text.replace("r = 1e-3", "r = 1e-5").replace("stop_without_gain_mm = 0.5", "")
     text = text.replace("error_trigger_mm = 0.2", "error_trigger_mm = 3.0")
     plan = tmp_path / "paper.toml"

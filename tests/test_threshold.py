@@ -98,18 +98,33 @@ def test_the_controller_runs_the_dead_zone_inverse_inside_the_plans_limits(setup
     assert thr.depth_mm(move.coeffs_mm) == pytest.approx(thr.depth_mm(planned.coeffs_mm) + 7.0)
 
 
-def test_a_planned_move_on_the_limits_is_pulled_back_onto_them(setup):
+def test_a_plan_on_its_limits_is_made_so_that_the_deepened_move_runs_whole(setup):
     plan, twin = setup
     ctl = _controller(plan, twin, threshold_mm=7.0, method="paper")
     ctl.observe(np.zeros(8))
     move = ctl.plan_next()
-    # The whole large bend: the plan's first move is on the envelope's floor already, so the
-    # deepened one is scaled back onto it, and the twin is told what that move forms beyond 7 mm.
-    assert thr.depth_mm(move.result.first_coeffs_mm) == pytest.approx(-plan.envelope.z_min_mm)
-    assert move.toolpath_mm.min() >= plan.envelope.z_min_mm - 1e-9
-    assert np.all(move.coeffs_mm <= np.asarray(plan.mpc.coeff_max_mm) + 1e-9)
+    # The whole large bend: the plan leans on the envelope's floor. Its rows are scaled by
+    # D / (D + T), so the planned effective move ends 7 mm above the floor and the move that runs is
+    # its whole inverse (not one pulled back onto the limits, which would form less than planned).
+    planned = move.result.first_coeffs_mm
+    assert thr.depth_mm(planned) == pytest.approx(-plan.envelope.z_min_mm - 7.0, abs=0.05)
+    np.testing.assert_allclose(move.coeffs_mm, thr.inverse(planned, 7.0), atol=1e-9)
+    assert move.toolpath_mm.min() >= plan.envelope.z_min_mm - 1e-6
+    assert np.all(move.coeffs_mm >= np.asarray(plan.mpc.coeff_min_mm) - 1e-6)
+    assert np.all(move.coeffs_mm <= np.asarray(plan.mpc.coeff_max_mm) + 1e-6)
     np.testing.assert_allclose(move.predicted_mm, twin.predict(np.zeros(8), thr.effective(move.coeffs_mm, 7.0)),
                                atol=1e-9)
+
+
+def test_with_a_change_bound_the_plan_is_not_scaled_and_the_deepening_pulls_back(setup):
+    plan, twin = setup
+    ctl = _controller(plan, twin, threshold_mm=7.0, method="paper", max_change_mm=60.0)
+    ctl.observe(np.zeros(8))
+    move = ctl.plan_next()
+    # The change bound's rows are not cones through 0: no scaling, the plan stays on the floor and
+    # what runs is pulled back onto it.
+    assert thr.depth_mm(move.result.first_coeffs_mm) == pytest.approx(-plan.envelope.z_min_mm, abs=1e-6)
+    assert move.toolpath_mm.min() >= plan.envelope.z_min_mm - 1e-9
 
 
 def test_the_gain_and_threshold_fit_what_the_strip_did(setup):
@@ -136,6 +151,31 @@ def test_the_gain_and_threshold_fit_what_the_strip_did(setup):
     g3 = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=0.0)
     g3.add(x0, u, free + 50.0 * dp)
     assert g3.gain == 3.0  # bounded
+
+
+def test_a_gain_prior_reads_a_shallow_move_that_barely_formed_as_a_higher_threshold(setup):
+    plan, twin = setup
+    x0 = np.zeros(8)
+    u = _path(-4.0, 3.0, -0.5, -0.3)  # about 10.7 mm deep
+    d = thr.depth_mm(u)
+    free = twin.predict(x0, np.zeros(5))
+    dp = twin.predict(x0, u) - free
+    # A coupon of a stiffer lot: the twin's gain, but a threshold of 9.5 mm instead of the prior 7.
+    measured = free + (1 - 9.5 / d) * dp
+    free_fit = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=7.0)
+    free_fit.add(x0, u, measured)
+    # One cycle cannot tell a low gain from a high threshold: without a gain prior the fit stays at
+    # the threshold prior and reads a gain on its lower bound, which makes the next, deeper move overshoot;
+    assert free_fit.threshold_mm == 7.0 and free_fit.gain < 0.4
+    # with the prior that a lot differs in its yield, not its gain, it reads the threshold.
+    held = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=7.0, gain_sigma=0.2, threshold_sigma_mm=3.0)
+    held.add(x0, u, measured)
+    assert held.threshold_mm == pytest.approx(9.5, abs=0.25) and held.gain == pytest.approx(1.0, abs=0.05)
+    # Data that insist still move the gain: two cycles of a strip that forms 1.8 x beyond 7 mm.
+    held2 = gain.GainEstimate(twin, 0.3, 3.0, threshold_prior_mm=7.0, gain_sigma=0.2, threshold_sigma_mm=3.0)
+    for s in (2.0, 3.0):
+        held2.add(x0, s * u, free + 1.8 * max(0.0, 1 - 7.0 / (s * d)) * s * dp)
+    assert held2.gain > 1.5
 
 
 def test_mode_gain_scales_b_and_nothing_else(setup):
@@ -298,3 +338,28 @@ def test_no_pass_whose_predicted_gain_is_below_the_scatter(setup):
     assert not goes.should_stop().stop
     assert np.array_equal(goes.toolpath_applied, first.toolpath_mm)  # the check left the applied move alone
     np.testing.assert_allclose(goes.plan_next().coeffs_mm, expected.coeffs_mm, atol=1e-12)
+
+
+def test_a_pass_predicted_to_end_within_the_tolerance_runs_however_small_its_gain(setup):
+    plan, twin = setup
+    r = np.asarray(plan.target.deflection_mm)
+    ctl = _stopper(plan, twin, 100.0)  # no pass gains 100 mm
+    ctl.observe(np.zeros(8))
+    ctl.plan_next()
+    ctl.begin_cycle()
+    near = r.copy()
+    near[-1] += 1.7  # 1.7 mm short at the tip, on target elsewhere
+    ctl.observe(near)
+    kept = (ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective)
+    nxt = ctl.plan_next()
+    ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective = kept
+    predicted = float(np.max(np.abs(nxt.predicted_mm - r)))
+    # The next pass gains well under 100 mm but is predicted to end within the tolerance: it runs.
+    assert predicted < plan.job.tolerance_mm and 1.7 - predicted < 100.0
+    assert not ctl.should_stop().stop
+    far = _stopper(plan, twin, 100.0)
+    far.observe(np.zeros(8))
+    far.plan_next()
+    far.begin_cycle()
+    far.observe(r / 2.0)  # half way: no pass ends within the tolerance, nor gains 100 mm
+    assert far.should_stop().reason == "no_gain"

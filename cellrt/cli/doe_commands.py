@@ -32,7 +32,10 @@ def register(sub) -> None:
         default=0,
         help="seed of the design and, with --simulate, of the plant (overrides a [fake] seed)",
     )
-    p.add_argument("--parts", type=int, default=80, help="number of sequences (default 80)")
+    p.add_argument("--parts", type=int, help="number of sequences (default 80; coverage: 160)")
+    p.add_argument("--design", choices=("paper", "coverage"), default="paper",
+                   help="paper: the paper's single-mode curves (default); coverage: the toolpaths the "
+                   "forming planner makes, every Chebyshev term across its box (cellrt/doe.py)")
     p.add_argument("--simulate", action="store_true", help="run the design on the surrogate plant, write NPZ")
     p.add_argument("--frames", type=int, default=10, help="Vicon frames averaged per snapshot (--simulate)")
     p.add_argument(
@@ -63,11 +66,13 @@ def main(args: argparse.Namespace) -> int:
     from cellrt import doe
     from cellrt.errors import BadInput
 
-    if args.parts < 1:
-        raise BadInput("--parts", f"must be >= 1, got {args.parts}")
+    coverage = args.design == "coverage"
+    parts = args.parts if args.parts is not None else (doe.COVERAGE_PARTS if coverage else doe.N_PARTS)
+    if parts < 1:
+        raise BadInput("--parts", f"must be >= 1, got {parts}")
     if args.seed < 0:
         raise BadInput("--seed", f"must be >= 0, got {args.seed}")
-    d = doe.design(args.seed, args.parts)
+    d = doe.coverage_design(args.seed, parts) if coverage else doe.design(args.seed, parts)
     if not args.simulate:
         if args.fake:
             raise BadInput("--fake", "only meaningful with --simulate")

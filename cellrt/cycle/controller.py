@@ -32,6 +32,10 @@ from cellrt.twin.lift import Twin
 from cellrt.twin.rls import Decision, Rls, RlsConfig, decide
 
 
+SCALE_ITERATIONS = 4  # solves of the bound-scale fixed point (cellrt/cycle/controller.py, solve)
+SCALE_TOLERANCE = 0.01
+
+
 def make_mpc(plan: Any, twin: Twin) -> CondensedMpc:
     """The plan's [mpc] and [envelope] as the condensed MPC on this twin."""
     mp, env = plan.mpc, plan.envelope
@@ -50,6 +54,13 @@ def make_mpc(plan: Any, twin: Twin) -> CondensedMpc:
                         solver=mp.solver)
 
 
+def input_threshold_mm(twin: Twin) -> float:
+    """The forming threshold the twin's inputs were trained beyond (0: the raw toolpath)."""
+    config = twin.header.get("config") if isinstance(twin.header, dict) else None
+    value = config.get("input_threshold_mm", 0.0) if isinstance(config, dict) else 0.0
+    return float(value) if isinstance(value, int | float) else 0.0
+
+
 def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:
     """The twin fits the cell and the plan: BadInput (naming `where`) if not."""
     if twin.n_x != m.N_TRACKERS:
@@ -58,6 +69,10 @@ def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:
         raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
     if len(plan.mpc.q_reduced) != twin.r:
         raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
+    trained_t = input_threshold_mm(twin)
+    if trained_t > 0.0 and plan.mpc.threshold_mm is None:
+        raise BadInput(where, f"the twin's input is the toolpath beyond a {trained_t:g} mm forming threshold "
+                              "(trained with input_threshold_mm); the plan must set [mpc] threshold_mm")
     rho = float(np.max(np.abs(np.linalg.eigvals(twin.A))))
     if rho >= 1.0 and not plan.mpc.allow_unstable_twin:
         raise BadInput(where, f"A has spectral radius {rho:.3f} >= 1: the twin's predictions grow without bound "
@@ -170,7 +185,9 @@ class FormingController:
         self.threshold = None if mp.threshold_mm is None else thr.Threshold(mp.threshold_mm, mp.threshold_formed_mm)
         self.u_effective: np.ndarray | None = None  # what the twin was given for the applied move
         a = plan.adaptation
-        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, mp.threshold_mm or 0.0)
+        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, mp.threshold_mm or 0.0,
+                                       gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
+                                       forgetting=a.gain_forgetting)
                      if a.mode == "gain" else None)
 
     # --- measurements ---------------------------------------------------------------------
@@ -205,8 +222,8 @@ class FormingController:
 
         Overshot: every tracker out of tolerance is past its target in the direction it moved from
         the initial shape; passes only bend further. No gain: the next plan's predicted max |x - r|
-        is not at least `scatter_mm` better than now (the plan is made and forgotten: the planner
-        is cold, so the pass planned next, if any, is the same)."""
+        is neither within the tolerance nor at least `scatter_mm` better than now (the plan is made
+        and forgotten: the planner is cold, so the pass planned next, if any, is the same)."""
         assert self.x is not None and self.x0 is not None
         tol = self.plan.job.tolerance_mm
         off = np.abs(self.x - self.target) >= tol
@@ -219,7 +236,9 @@ class FormingController:
             move = self.plan_next()
         finally:
             self.pred, self.u_applied, self.toolpath_applied, self.u_effective = kept
-        if self.max_error_mm() - float(np.max(np.abs(move.predicted_mm - self.target))) < scatter_mm:
+        predicted = float(np.max(np.abs(move.predicted_mm - self.target)))
+        # A pass predicted to end within the tolerance is worth running, however small its gain.
+        if predicted >= tol and self.max_error_mm() - predicted < scatter_mm:
             return "no_gain"
         return ""
 
@@ -235,7 +254,7 @@ class FormingController:
         mp = self.plan.mpc
         rho: float | None = None
         z_ref = plan_reference(self.plan, self.twin, self.x, self.target, self.last_rel_error, self.z_target)
-        res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
+        res = self.solve(z0, z_ref, prev)
         u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
         if mp.method == "safe":
             rho = approach.uncertainty(self.last_rel_error, mp.approach_prior, mp.approach_min, mp.approach_max)
@@ -246,7 +265,7 @@ class FormingController:
                     self.plan.job.tolerance_mm) > mp.overshoot_margin_mm:
                 rho = min(1.5 * rho + 0.25, mp.approach_max)
                 z_ref = self.twin.lift(approach.reference(self.x, self.target, rho))
-                res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
+                res = self.solve(z0, z_ref, prev)
                 u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
@@ -259,6 +278,32 @@ class FormingController:
         self.pred, self.u_applied, self.toolpath_applied = move.predicted_mm, move.coeffs_mm, move.toolpath_mm
         self.u_effective = u_eff
         return move
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, prev: np.ndarray | None) -> MpcResult:
+        """The MPC's plan; with a forming threshold, one whose deepened first move stays inside the limits.
+
+        The planner's moves are effective ones (the part beyond the threshold T); what runs is the
+        move deepened by T, scaled up by (D + T) / D for a move of effective depth D. So the plan's
+        rows are scaled by D / (D + T): the limits hold for what runs, not only for what was
+        planned. D depends on the plan, so the scale is iterated to its fixed point (two or three
+        solves: a plan on its depth limit converges to D = 45 - T). Without this, a plan that
+        leans on a coefficient's bound is pulled back by the deepening and forms far less than
+        planned, cycle after cycle (a stall). The change bound's rows are not cones through 0:
+        with one, the deepening's pull-back alone keeps what runs inside."""
+        res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
+        if self.threshold is None or self.threshold.mm <= 0.0 or self.plan.mpc.max_change_mm is not None:
+            return res
+        scale = 1.0
+        for _ in range(SCALE_ITERATIONS):
+            d = thr.depth_mm(res.first_coeffs_mm)
+            if d <= 0.0:
+                return res
+            new = d / (d + self.threshold.mm)
+            if abs(new - scale) < SCALE_TOLERANCE:
+                return res
+            scale = new
+            res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start, bound_scale=scale)
+        return res
 
     def applied_move(self, planned: np.ndarray, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """The move to run and the twin's input for it: the plan's first move itself, or (with a

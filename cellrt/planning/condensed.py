@@ -191,12 +191,17 @@ class CondensedMpc(_Problem):
         *,
         z_prev_mm: np.ndarray | None = None,
         warm_start: bool = True,
+        bound_scale: float = 1.0,
     ) -> MpcResult:
         """Plan N moves from the measured lift z0 toward z_ref = lift(target).
 
         z_prev_mm: the previous cycle's toolpath (20 points, mm), for the change bound (if the limits
         have one; None on the first cycle). warm_start: start the solver from the previous plan
         shifted by one move (DAQP: its active set; OSQP: its iterate), else from nothing.
+        bound_scale: every move's rows (box, envelope, g2) scaled by this factor in (0, 1]: the
+        moves planned are a share of what will run (a forming threshold's deepening, cellrt/threshold.py),
+        and what runs must stay inside the limits. The rows are cones through c = 0 (the box and the
+        envelope hold 0), so scaling keeps them feasible.
         Raises MpcInfeasible (constraints conflict) or MpcError (no convergence); never a fallback.
         """
         t0 = time.perf_counter()
@@ -207,6 +212,10 @@ class CondensedMpc(_Problem):
         free = self.free_response(z0)
         q = 2.0 * self.linear_term(free, z_ref)
         lo, hi = self.bounds(z_prev)
+        if bound_scale != 1.0:
+            if not 0.0 < bound_scale <= 1.0:
+                raise ValueError(f"bound_scale must be in (0, 1], got {bound_scale}")
+            lo, hi = lo * bound_scale, hi * bound_scale
         answer = self._daqp_solve(q, lo, hi, warm_start) if self.solver == "daqp" else ""
         if isinstance(answer, str):  # OSQP alone, or DAQP's answer could not be used (why)
             if answer:

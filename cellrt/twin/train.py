@@ -99,6 +99,12 @@ class TrainConfig(Struct, kw_only=True, forbid_unknown_fields=True):
     # and an MPC that "holds" a shape pushes on a model that drifts. idle_parts x (training parts)
     # sequences of one measured shape repeated under u = 0 are added to the training windows.
     idle_parts: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
+    # Not in the paper: the twin's input is the toolpath's part beyond a forming threshold T (mm),
+    # u (1 - T / D) for a toolpath of depth D = max |z| > T, else 0 (cellrt/threshold.py). The strip
+    # yields only where the wheel bends it past its yield curvature, so a linear-in-u twin of the raw
+    # toolpath fits chord slopes; of the effective one, the response beyond yield. 0: the raw toolpath.
+    # A plan that runs such a twin must say the same in `[mpc] threshold_mm` (its prior).
+    input_threshold_mm: NonNeg = 0.0
     seed: int = 0
     threads: PosInt = 1
     stability: Literal["exact", "lagged"] = "lagged"
@@ -215,6 +221,18 @@ def check_sizes(data: Dataset, cfg: TrainConfig) -> None:
         )
 
 
+def effective_inputs(u_mm: np.ndarray, threshold_mm: float) -> np.ndarray:
+    """The twin's inputs (Chebyshev coefficients, mm) of toolpaths (..., 20): their part beyond
+    the threshold (shape kept, depth D = max |z| reduced by T; nothing below it)."""
+    c = chebyshev.fit(u_mm)
+    if threshold_mm <= 0.0:
+        return c
+    depth = np.max(np.abs(np.asarray(u_mm, dtype=float)), axis=-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.where(depth > threshold_mm, 1.0 - threshold_mm / depth, 0.0)
+    return c * share
+
+
 def fit_replicate(
     data: Dataset,
     cfg: TrainConfig,
@@ -225,7 +243,7 @@ def fit_replicate(
 
     check_sizes(data, cfg)
     train_idx, val_idx = split(data.n_parts, cfg.val_parts, cfg.seed, replicate)
-    C = chebyshev.fit(data.U)  # (parts, N, 5) mm
+    C = effective_inputs(data.U, cfg.input_threshold_mm)  # (parts, N, 5) mm
     pca = pod.fit(data.X[train_idx], cfg.n_modes, center=cfg.pca_center)
     xt = pca.project(data.X)
     # Unit std per PCA mode, unit RMS per Chebyshev term, floored so a mode/term that never

@@ -127,3 +127,45 @@ def test_dataset_files_concatenate_and_must_agree(tmp_path) -> None:
     dataset.save_npz(tmp_path / "c.npz", c)
     with pytest.raises(BadInput, match="N = 5 cycles"):
         dataset.load([tmp_path / "a.npz", tmp_path / "c.npz"])
+
+
+def test_effective_inputs_are_the_toolpath_beyond_the_threshold() -> None:
+    from cellrt import threshold as thr
+    from cellrt.twin import chebyshev
+
+    y = chebyshev.y_grid() / chebyshev.y_grid()[-1]
+    deep = -20.0 * np.sin(0.75 * np.pi * y)  # a downward toolpath, ~20 mm deep
+    shallow = 0.2 * deep
+    u = np.stack([deep, shallow, -deep])[None]  # (1 part, 3 cycles, 20): an upward one too
+    c = train.effective_inputs(u, 6.0)
+    raw = chebyshev.fit(u)
+    d = float(np.max(np.abs(deep)))
+    np.testing.assert_allclose(c[0, 0], raw[0, 0] * (1 - 6.0 / d))  # the shape, 6 mm less deep
+    # as the controller says (it takes the depth of the 5-term fit, not of the 20 points)
+    np.testing.assert_allclose(c[0, 0], thr.effective(raw[0, 0], 6.0), rtol=1e-3)
+    np.testing.assert_array_equal(c[0, 1], np.zeros(5))  # shallower than the threshold: nothing
+    np.testing.assert_allclose(c[0, 2], -c[0, 0])  # the dead zone is symmetric
+    np.testing.assert_array_equal(train.effective_inputs(u, 0.0), raw)  # 0: the raw toolpath
+
+
+def test_a_twin_trained_beyond_a_threshold_says_so_and_plans_must_agree(tmp_path) -> None:
+    import copy
+    import dataclasses
+    from pathlib import Path
+
+    from cellrt import plan as planlib
+    from cellrt.cycle.controller import check_twin_fits, input_threshold_mm
+
+    data = dataset.synthetic(20, 6, seed=2)
+    run = train.train(data, train.config_from(TINY | {"epochs": 2, "val_parts": 4, "input_threshold_mm": 6.0}),
+                      replicates=1)
+    twin = run.saved.twin
+    assert run.header["config"]["input_threshold_mm"] == 6.0
+    root = Path(__file__).resolve().parents[2]
+    plan = planlib.load(root / "plans" / "large-deformation.toml")
+    twin = dataclasses.replace(twin, header=run.header)  # the header a saved file carries
+    assert input_threshold_mm(twin) == 6.0
+    raw = copy.deepcopy(plan)
+    raw.mpc.threshold_mm = None
+    with pytest.raises(BadInput, match="threshold_mm"):
+        check_twin_fits(raw, twin, "twin.npz")

@@ -87,4 +87,6 @@ def test_the_plan_picks_the_condensed_qp_solver(solver, tmp_path):
     assert mpc.solver == solver
     z0 = twin.lift(np.zeros(8))
     res = mpc.solve(z0, twin.lift(np.asarray(p.target.deflection_mm)), warm_start=False)
-    assert res.solver == solver and res.status == "solved" and res.kkt_residual < 1e-9
+    # DAQP is exact; OSQP's answer is its polished point or, where polishing misses the active set,
+    # its last ADMM stage's (eps 1e-8: cellrt/planning/condensed.py).
+    assert res.solver == solver and res.status == "solved" and res.kkt_residual < (1e-9 if solver == "daqp" else 1e-7)

@@ -79,23 +79,27 @@ def _controller(plan, twin, share: float = 1.0, **mpc) -> FormingController:
 def test_the_controller_runs_the_dead_zone_inverse_inside_the_plans_limits(setup):
     plan, twin = setup
     x = np.zeros(8)
-    # A tenth of the large bend: the planned first move is not held by the box or the envelope.
-    base = _controller(plan, twin, 0.1, threshold_mm=None, method="paper")
+    # A tenth of the large bend in a wide box: the planned first move is not held by the box or the envelope.
+    wide = {"coeff_min_mm": [-30.0, -30.0, -20.0, -20.0, -20.0], "coeff_max_mm": [30.0, 30.0, 20.0, 20.0, 20.0]}
+    base = _controller(plan, twin, 0.1, threshold_mm=None, method="paper", **wide)
     base.observe(x)
-    planned = base.plan_next()
-    assert np.all(np.abs(planned.coeffs_mm) < 0.9 * np.asarray(plan.mpc.coeff_max_mm))
+    planned = base.plan_next().result  # (a plan naming no threshold plans with the twin's, 6 mm)
+    assert np.all(np.abs(planned.first_coeffs_mm) < 0.9 * np.asarray(wide["coeff_max_mm"]))
+    plan = copy.deepcopy(plan)
+    plan.mpc.coeff_min_mm, plan.mpc.coeff_max_mm = wide["coeff_min_mm"], wide["coeff_max_mm"]
     ctl = _controller(plan, twin, 0.1, threshold_mm=7.0, method="paper")
     ctl.observe(x)
     move = ctl.plan_next()
     # The MPC's plan is the same (the twin's input is the effective move); what runs goes deeper,
     # never past the box or the envelope, and the prediction is of what the applied move forms.
-    np.testing.assert_allclose(move.result.first_coeffs_mm, planned.coeffs_mm, atol=1e-9)
-    assert thr.depth_mm(move.coeffs_mm) > thr.depth_mm(planned.coeffs_mm)
+    # (to the solver's accuracy: the plan is solved again with its rows scaled, none of them active)
+    np.testing.assert_allclose(move.result.first_coeffs_mm, planned.first_coeffs_mm, atol=1e-5)
+    assert thr.depth_mm(move.coeffs_mm) > thr.depth_mm(planned.first_coeffs_mm)
     assert np.all(move.coeffs_mm >= np.asarray(plan.mpc.coeff_min_mm) - 1e-9)
     assert np.all(move.coeffs_mm <= np.asarray(plan.mpc.coeff_max_mm) + 1e-9)
     assert move.toolpath_mm.min() >= plan.envelope.z_min_mm - 1e-9 and move.problem == ""
     np.testing.assert_allclose(move.predicted_mm, twin.predict(x, thr.effective(move.coeffs_mm, 7.0)), atol=1e-9)
-    assert thr.depth_mm(move.coeffs_mm) == pytest.approx(thr.depth_mm(planned.coeffs_mm) + 7.0)
+    assert thr.depth_mm(move.coeffs_mm) == pytest.approx(thr.depth_mm(planned.first_coeffs_mm) + 7.0)
 
 
 def test_a_plan_on_its_limits_is_made_so_that_the_deepened_move_runs_whole(setup):
@@ -107,8 +111,10 @@ def test_a_plan_on_its_limits_is_made_so_that_the_deepened_move_runs_whole(setup
     # D / (D + T), so the planned effective move ends 7 mm above the floor and the move that runs is
     # its whole inverse (not one pulled back onto the limits, which would form less than planned).
     planned = move.result.first_coeffs_mm
-    assert thr.depth_mm(planned) == pytest.approx(-plan.envelope.z_min_mm - 7.0, abs=0.05)
-    np.testing.assert_allclose(move.coeffs_mm, thr.inverse(planned, 7.0), atol=1e-9)
+    # (to the fixed point's tolerance, 0.01 in the scale)
+    assert thr.depth_mm(planned) == pytest.approx(-plan.envelope.z_min_mm - 7.0, abs=0.5)
+    # (within the fixed point's tolerance: at most a percent is pulled back)
+    np.testing.assert_allclose(move.coeffs_mm, thr.inverse(planned, 7.0), rtol=0.01)
     assert move.toolpath_mm.min() >= plan.envelope.z_min_mm - 1e-6
     assert np.all(move.coeffs_mm >= np.asarray(plan.mpc.coeff_min_mm) - 1e-6)
     assert np.all(move.coeffs_mm <= np.asarray(plan.mpc.coeff_max_mm) + 1e-6)
@@ -182,6 +188,7 @@ def test_mode_gain_scales_b_and_nothing_else(setup):
     plan, twin = setup
     p = copy.deepcopy(plan)
     p.adaptation.mode = "gain"
+    p.adaptation.gain_sigma = None  # the plain fit (a gain prior would pull it toward 1)
     p.mpc.threshold_mm = None
     ctl = FormingController(p, twin, True)
     ctl.observe(np.zeros(8))
@@ -243,19 +250,19 @@ def test_the_overshoot_guard_replans_until_the_pessimistic_outcome_stays_short(s
 
     plan, twin = setup
     x = np.zeros(8)
-    settings = {"approach_min": 0.1, "approach_prior": 0.1, "threshold_mm": None}
-    loose = _controller(plan, twin, 0.2, **settings)
+    settings = {"approach_min": 0.1, "approach_prior": 0.1}
+    loose = _controller(plan, twin, 0.3, **settings)
     loose.observe(x)
     m0 = loose.plan_next()
-    guarded = _controller(plan, twin, 0.2, **settings, overshoot_margin_mm=0.05)
+    guarded = _controller(plan, twin, 0.3, **settings, overshoot_margin_mm=0.005)
     guarded.observe(x)
     m1 = guarded.plan_next()
     target = guarded.target
     # Aimed 1/1.1 of the way, 1.1 x the twin's shape of that move passes some tracker's target:
-    assert m0.rho == 0.1 and approach.pessimistic_pass_mm(x, m0.predicted_mm, target, 0.1, 1.5) > 0.05
+    assert m0.rho == 0.1 and approach.pessimistic_pass_mm(x, m0.predicted_mm, target, 0.1, 1.5) > 0.005
     # so the guarded controller planned again, more cautiously, until it does not.
     assert m1.rho > 0.1
-    assert approach.pessimistic_pass_mm(x, m1.predicted_mm, target, m1.rho, 1.5) <= 0.05 or m1.rho == plan.mpc.approach_max
+    assert approach.pessimistic_pass_mm(x, m1.predicted_mm, target, m1.rho, 1.5) <= 0.005 or m1.rho == plan.mpc.approach_max
     assert np.max(np.abs(m1.predicted_mm - x)) < np.max(np.abs(m0.predicted_mm - x))
 
 

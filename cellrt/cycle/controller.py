@@ -69,10 +69,6 @@ def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:
         raise BadInput(where, f"twin takes {twin.p} Chebyshev terms, the planner makes {m.N_CHEB}")
     if len(plan.mpc.q_reduced) != twin.r:
         raise BadInput(f"{plan.path}: mpc.q_reduced", f"has {len(plan.mpc.q_reduced)} weights, the twin has {twin.r} PCA modes")
-    trained_t = input_threshold_mm(twin)
-    if trained_t > 0.0 and plan.mpc.threshold_mm is None:
-        raise BadInput(where, f"the twin's input is the toolpath beyond a {trained_t:g} mm forming threshold "
-                              "(trained with input_threshold_mm); the plan must set [mpc] threshold_mm")
     rho = float(np.max(np.abs(np.linalg.eigvals(twin.A))))
     if rho >= 1.0 and not plan.mpc.allow_unstable_twin:
         raise BadInput(where, f"A has spectral radius {rho:.3f} >= 1: the twin's predictions grow without bound "
@@ -181,11 +177,13 @@ class FormingController:
         self.toolpath_applied: np.ndarray | None = None
         self.last_rel_error: float | None = None  # the twin's last relative prediction error (approach)
         mp = plan.mpc
-        # The forming threshold's estimate (cellrt/threshold.py); None: the twin's input is the toolpath.
-        self.threshold = None if mp.threshold_mm is None else thr.Threshold(mp.threshold_mm, mp.threshold_formed_mm)
+        # The forming threshold's estimate (cellrt/threshold.py), its prior the plan's or, if the plan
+        # names none, the one the twin's inputs were trained beyond; None: the twin's input is the toolpath.
+        prior = mp.threshold_mm if mp.threshold_mm is not None else (input_threshold_mm(twin) or None)
+        self.threshold = None if prior is None else thr.Threshold(prior, mp.threshold_formed_mm)
         self.u_effective: np.ndarray | None = None  # what the twin was given for the applied move
         a = plan.adaptation
-        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, mp.threshold_mm or 0.0,
+        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, prior or 0.0,
                                        gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
                                        forgetting=a.gain_forgetting)
                      if a.mode == "gain" else None)

@@ -103,7 +103,7 @@ class TrainConfig(Struct, kw_only=True, forbid_unknown_fields=True):
     # u (1 - T / D) for a toolpath of depth D = max |z| > T, else 0 (cellrt/threshold.py). The strip
     # yields only where the wheel bends it past its yield curvature, so a linear-in-u twin of the raw
     # toolpath fits chord slopes; of the effective one, the response beyond yield. 0: the raw toolpath.
-    # A plan that runs such a twin must say the same in `[mpc] threshold_mm` (its prior).
+    # A plan that runs such a twin plans with this threshold unless its `[mpc] threshold_mm` names a prior.
     input_threshold_mm: NonNeg = 0.0
     seed: int = 0
     threads: PosInt = 1

@@ -148,24 +148,26 @@ def test_effective_inputs_are_the_toolpath_beyond_the_threshold() -> None:
     np.testing.assert_array_equal(train.effective_inputs(u, 0.0), raw)  # 0: the raw toolpath
 
 
-def test_a_twin_trained_beyond_a_threshold_says_so_and_plans_must_agree(tmp_path) -> None:
+def test_a_twin_trained_beyond_a_threshold_says_so_and_plans_default_to_it(tmp_path) -> None:
     import copy
     import dataclasses
     from pathlib import Path
 
     from cellrt import plan as planlib
-    from cellrt.cycle.controller import check_twin_fits, input_threshold_mm
+    from cellrt.cycle.controller import FormingController, input_threshold_mm
 
     data = dataset.synthetic(20, 6, seed=2)
     run = train.train(data, train.config_from(TINY | {"epochs": 2, "val_parts": 4, "input_threshold_mm": 6.0}),
                       replicates=1)
-    twin = run.saved.twin
     assert run.header["config"]["input_threshold_mm"] == 6.0
+    twin = dataclasses.replace(run.saved.twin, header=run.header)  # the header a saved file carries
+    assert input_threshold_mm(twin) == 6.0
+    assert input_threshold_mm(dataclasses.replace(twin, header={})) == 0.0  # a twin of the raw toolpath
     root = Path(__file__).resolve().parents[2]
     plan = planlib.load(root / "plans" / "large-deformation.toml")
-    twin = dataclasses.replace(twin, header=run.header)  # the header a saved file carries
-    assert input_threshold_mm(twin) == 6.0
-    raw = copy.deepcopy(plan)
-    raw.mpc.threshold_mm = None
-    with pytest.raises(BadInput, match="threshold_mm"):
-        check_twin_fits(raw, twin, "twin.npz")
+    # A plan that names no threshold plans with the twin's: its input is never the raw toolpath.
+    silent = copy.deepcopy(plan)
+    silent.mpc.threshold_mm = None
+    assert FormingController(silent, twin, True).threshold.mm == 6.0
+    assert FormingController(plan, twin, True).threshold.mm == plan.mpc.threshold_mm  # the plan's prior wins
+    assert FormingController(silent, dataclasses.replace(twin, header={}), True).threshold is None

@@ -392,24 +392,26 @@ def test_the_arms_wider_limits_do_not_widen_a_jobs_envelope(tmp_path):
     assert not [h for h in cell.nodes[topics.ARM].stats.history if h[0] == "run_toolpath"]
 
 
-def test_the_shipped_campaign_twin_is_the_campaigns_and_fits_the_shipped_plans():
-    """plans/twins/campaign.twin.npz: trained from the 80-part campaign's logs (plans/twins/README.md
-    has the command that reproduces it), reproducibly, and usable by every shipped job plan."""
-    from cellrt.cycle.controller import check_twin_fits
+def test_the_default_twin_is_the_coverage_campaigns_and_fits_the_shipped_plans():
+    """plans/twins/default.twin.npz: trained from the 160-part coverage campaign's logs through the
+    runtime (plans/twins/README.md has the command that reproduces it), reproducibly, beyond the
+    forming threshold, and usable by every shipped job plan."""
+    from cellrt.cycle.controller import check_twin_fits, input_threshold_mm
     from cellrt.twin import twinfile
 
-    path = ROOT / "plans" / "twins" / "campaign.twin.npz"
+    path = ROOT / "plans" / "twins" / "default.twin.npz"
     twin = twinfile.load(path)
     head = twin.header
     assert head["reproducible"] is True and "created_utc" not in head
     names = head["data"]["train_parts"] + head["data"]["val_parts"]
-    assert head["data"]["parts"] == 80 and head["data"]["cycles"] == 6
-    assert sorted(names) == sorted(f"doe-default#part{k}" for k in range(80))
+    assert head["data"]["parts"] == 160 and head["data"]["cycles"] == 6
+    assert sorted(names) == sorted(f"doe-coverage#part{k}" for k in range(160))
     assert head["metrics"]["replicates"]["count"] == 15
+    assert input_threshold_mm(twin) == 6.0
     readme = (ROOT / "plans" / "twins" / "README.md").read_text()
     import hashlib
 
     # The README's reproduction command names the file it makes by its bytes' sha256.
-    assert hashlib.sha256(path.read_bytes()).hexdigest()[:16] in readme and "--campaign-id doe-default" in readme
+    assert hashlib.sha256(path.read_bytes()).hexdigest()[:16] in readme and "--campaign-id doe-coverage" in readme
     for plan in ("moderate-deformation", "large-deformation"):
         check_twin_fits(load_plan(ROOT / "plans" / f"{plan}.toml"), twin, str(path))

@@ -31,7 +31,6 @@ from cellrt.twin import chebyshev
 from cellrt.twin.lift import Twin
 from cellrt.twin.rls import Decision, Rls, RlsConfig, decide
 
-
 SCALE_ITERATIONS = 4  # solves of the bound-scale fixed point (cellrt/cycle/controller.py, solve)
 SCALE_TOLERANCE = 0.01
 

@@ -25,12 +25,13 @@ from faultcheck import STOP_AFTER_FAULT_MS, check_job_faulted
 
 from cellrt.benchmarks.fault_harness import CAPTURE_FRAMES, FORCE_LIMIT, FaultCase, fault_plan, run_fault_job
 
-# The paper's planning and update settings (the shipped plan's are the safe-side approach): the
-# infeasibility below is a property of OSQP's precision on the trajectory these settings make.
+# The paper's planning and update settings on the paper's twin (the shipped plan's are the safe-side
+# approach on the coverage twin): the infeasibility below is a property of OSQP's precision on the
+# trajectory these settings make.
 PAPER_METHOD = {'method = "safe"': 'method = "paper"', "error_trigger_mm = 0.2": "error_trigger_mm = 3.0",
                 "exclude_h2 = true": "exclude_h2 = false", 'mode = "gain"': 'mode = "rls"',
-                "threshold_mm = 7.0": "", "r = 1e-3": "r = 1e-5",
-                "stop_without_gain_mm = 0.5": ""}
+                "threshold_mm = 8.0": "", "r = 1e-3": "r = 1e-5",
+                "stop_without_gain_mm = 0.5": "", "twins/default.twin.npz": "twins/paper-doe.twin.npz"}
 
 
 def run_device_fault(tmp_path, replace: dict[str, str], seed: int = 2):

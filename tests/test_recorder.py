@@ -181,47 +181,38 @@ def test_a_100_mb_message_is_refused_at_the_edge_and_the_recorder_stays_small(ro
     assert peak - rss0 < 400 * 1024 * 1024, (rss0, peak)
 
 
-def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
+def _queue_only_recorder(**limits):
+    """A Recorder with its queue alone: no file, no writer thread."""
     from types import SimpleNamespace
 
-    from cellrt.bus.session import Received
+    import cellrt.logs.recorder as recorder_mod
     from cellrt.logs.recorder import Recorder
 
     class NoSink:
         def __init__(self, *a, **k):
             pass
 
-    import cellrt.logs.recorder as recorder_mod
-
     real = recorder_mod.McapSink
-    recorder_mod.McapSink = NoSink  # the queue alone: no file, no writer thread
+    recorder_mod.McapSink = NoSink
     try:
-        rec = Recorder(SimpleNamespace(cell_id=CELL), "unused.mcap", queue_max=1000, queue_max_bytes=10_000)
+        return Recorder(SimpleNamespace(cell_id=CELL), "unused.mcap", **limits)
     finally:
         recorder_mod.McapSink = real
+
+
+def test_the_queue_is_bounded_in_bytes_as_well_as_samples():
+    from cellrt.bus.session import Received
+
+    rec = _queue_only_recorder(queue_max=1000, queue_max_bytes=10_000)
     for i in range(20):
         rec._on_sample(Received(key=f"cell/{CELL}/test/x", type_name="Heartbeat", payload=b"y" * 1000, recv_ns=i))
     assert rec.queue_depth == 10 and rec.counts.dropped == 10 and rec.counts.received == 20
 
 
 def test_the_queue_is_bounded_in_samples():
-    from types import SimpleNamespace
-
     from cellrt.bus.session import Received
-    from cellrt.logs.recorder import Recorder
 
-    class NoSink:
-        def __init__(self, *a, **k):
-            pass
-
-    import cellrt.logs.recorder as recorder_mod
-
-    real = recorder_mod.McapSink
-    recorder_mod.McapSink = NoSink  # the queue alone: no file, no writer thread
-    try:
-        rec = Recorder(SimpleNamespace(cell_id=CELL), "unused.mcap", queue_max=5)
-    finally:
-        recorder_mod.McapSink = real
+    rec = _queue_only_recorder(queue_max=5)
     for i in range(8):
         rec._on_sample(Received(f"cell/{CELL}/test/x", "Heartbeat", b"{}", i))
     assert rec.queue_depth == 5 and rec.counts.dropped == 3 and rec.counts.received == 8

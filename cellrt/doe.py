@@ -87,6 +87,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from cellrt.errors import BadInput
+from cellrt.twin import chebyshev
 from cellrt.twin.chebyshev import y_grid
 
 if TYPE_CHECKING:  # the fake plant is imported only by simulate()
@@ -220,8 +221,6 @@ def coverage_toolpath(rng: np.random.Generator, max_depth_mm: float, tries: int 
     """One toolpath (20 points) the planner could plan: T1..T4 uniform in the box, T0 so that it
     starts at z = 0 (h2), ending at least the margin below its start (g2), inside the envelope,
     no deeper than `max_depth_mm`."""
-    from cellrt.twin import chebyshev
-
     lo, hi = np.asarray(COVERAGE_COEFF_MIN_MM), np.asarray(COVERAGE_COEFF_MAX_MM)
     start = chebyshev.start_row()
     for _ in range(tries):

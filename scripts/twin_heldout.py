@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
@@ -20,16 +19,15 @@ from cellrt.twin import dataset, dmdc, pod, train, twinfile
 
 
 def load(paths: list[str]) -> dataset.Dataset:
-    """NPZ files and job logs (cellrt/twin/dataset.py), or one campaign folder (cellrt/campaign.py)."""
-    if len(paths) == 1 and Path(paths[0]).is_dir():
-        from cellrt import campaign
+    """What `cellrt train` reads: NPZ files, job logs, or a campaign folder."""
+    from cellrt import campaign
+    from cellrt.logs import training_set
 
-        return campaign.dataset(Path(paths[0]))
-    return dataset.load(paths)
+    return training_set.load(paths, folder=campaign.dataset)
 
 
 def figures(predict, rollout, X: np.ndarray, C: np.ndarray) -> dict[str, float]:
-    err1 = predict(X[:, :-1], C) - X[:, 1:]
+    err1 = train.one_step_errors(predict, X, C)
     errm = rollout(X[:, 0], C) - X[:, 1:]
     return {"one_step_mae_mm": float(np.abs(err1).mean()), "multi_step_mae_mm": float(np.abs(errm).mean()),
             "tip_within_5mm_frac": float(np.mean(np.abs(err1[..., -1]) <= 5.0)), "predictions": int(err1[..., 0].size)}

@@ -111,22 +111,16 @@ def access_control(cell_id: str, roles: dict[str, Role] | None = None, subject_k
     subjects: list[dict[str, Any]] = []
     for node, role in roles.items():
         own: list[str] = []
-        if role.publish:
-            rules.append({"id": f"{node}-publish", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-                          "key_exprs": keys(role.publish)})
-            own.append(f"{node}-publish")
-        if role.serve:
-            rules.append({"id": f"{node}-serve", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["declare_queryable", "reply"], "key_exprs": keys(role.serve)})
-            own.append(f"{node}-serve")
-        if role.command:
-            rules.append({"id": f"{node}-command", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-                          "key_exprs": keys(role.command)})
-            own.append(f"{node}-command")
-        if role.token:
-            rules.append({"id": f"{node}-token", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["liveliness_token"], "key_exprs": [topics.alive_key(cell_id, node)]})
-            own.append(f"{node}-token")
+        # A node's own rules: what it may put, serve, ask and announce, each on its own keys only.
+        grants = (("publish", ["put"], keys(role.publish)),
+                  ("serve", ["declare_queryable", "reply"], keys(role.serve)),
+                  ("command", ["query"], keys(role.command)),
+                  ("token", ["liveliness_token"], [topics.alive_key(cell_id, node)] if role.token else []))
+        for what, messages, key_exprs in grants:
+            if key_exprs:
+                rules.append({"id": f"{node}-{what}", "permission": "allow", "flows": ["ingress"],
+                              "messages": messages, "key_exprs": key_exprs})
+                own.append(f"{node}-{what}")
         own.append("deliver")
         if role.listen:
             own.append("listen")

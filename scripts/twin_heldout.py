@@ -14,8 +14,7 @@ import json
 
 import numpy as np
 
-from cellrt.cycle.controller import input_threshold_mm
-from cellrt.twin import dataset, dmdc, pod, train, twinfile
+from cellrt.twin import dataset, dead_zone, dmdc, pod, train, twinfile
 
 
 def load(paths: list[str]) -> dataset.Dataset:
@@ -49,13 +48,17 @@ def main() -> int:
     out: dict[str, dict[str, dict[str, float]]] = {}
     for path in a.twin:
         twin = twinfile.load(path)
-        t = input_threshold_mm(twin)
+        im = dead_zone.InputModel.of(twin.header)
+
+        def inputs(u: np.ndarray, im: dead_zone.InputModel = im) -> np.ndarray:
+            return train.effective_inputs(u, im.threshold_mm, im.kind, im.hardening)
+
         pca = pod.fit(fit_data.X, twin.r, center=False)
-        base = dmdc.fit(pca.project(fit_data.X), train.effective_inputs(fit_data.U, t))
+        base = dmdc.fit(pca.project(fit_data.X), inputs(fit_data.U))
         rows: dict[str, dict[str, float]] = {}
         for test in a.test:
             d = load([test])
-            C = train.effective_inputs(d.U, t)
+            C = inputs(d.U)
             rows[test] = {"twin": figures(twin.predict, twin.rollout, d.X, C),
                           "dmdc": figures(*dmdc_predictors(pca, base), d.X, C)}
         out[path] = rows

@@ -192,6 +192,7 @@ class CondensedMpc(_Problem):
         z_prev_mm: np.ndarray | None = None,
         warm_start: bool = True,
         bound_scale: float = 1.0,
+        first_input: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> MpcResult:
         """Plan N moves from the measured lift z0 toward z_ref = lift(target).
 
@@ -202,6 +203,10 @@ class CondensedMpc(_Problem):
         moves planned are a share of what will run (a forming threshold's deepening, cellrt/threshold.py),
         and what runs must stay inside the limits. The rows are cones through c = 0 (the box and the
         envelope hold 0), so scaling keeps them feasible.
+        first_input: (M, o), the first move's model input is M c_0 + o (mm) instead of c_0: the
+        first move is planned as the toolpath that runs, through the twin's input map linearised
+        around a guess (a local forming threshold, cellrt/twin/dead_zone.py); the later moves stay
+        the model's own inputs. Its rows are then those of what runs, unscaled.
         Raises MpcInfeasible (constraints conflict) or MpcError (no convergence); never a fallback.
         """
         t0 = time.perf_counter()
@@ -210,24 +215,68 @@ class CondensedMpc(_Problem):
         if self.quick_check(z_prev):
             self.raise_if_infeasible(z_prev)
         free = self.free_response(z0)
-        q = 2.0 * self.linear_term(free, z_ref)
+        gamma = None
+        if first_input is None:
+            q = 2.0 * self.linear_term(free, z_ref)
+            p_dense = self._p_dense
+        else:
+            gamma, free = self._first_move_terms(first_input, free)
+            e = free[1:] - z_ref
+            qk = np.vstack([np.tile(self.q, (self.n - 1, 1)), self.qn[None, :]])  # (N, d_z)
+            q = 2.0 * np.einsum("kdv,kd->v", gamma, qk * e)
+            h = np.einsum("kdv,kd,kdw->vw", gamma, qk, gamma) + np.kron(np.eye(self.n), self.r_w)
+            p_dense = np.ascontiguousarray(h + h.T)  # 2 H, exactly symmetric
         lo, hi = self.bounds(z_prev)
         if bound_scale != 1.0:
             if not 0.0 < bound_scale <= 1.0:
                 raise ValueError(f"bound_scale must be in (0, 1], got {bound_scale}")
             lo, hi = lo * bound_scale, hi * bound_scale
-        answer = self._daqp_solve(q, lo, hi, warm_start) if self.solver == "daqp" else ""
-        if isinstance(answer, str):  # OSQP alone, or DAQP's answer could not be used (why)
-            if answer:
-                log.warning("MPC: %s; solving with OSQP instead", answer)
-            w, y, meta = self._osqp_solve(q, lo, hi, z_prev, warm_start)
-            meta["fallback"] = answer
-        else:
-            w, y, meta = answer
+        saved = self._p_dense
+        if p_dense is not saved:  # this solve's P only: OSQP, if it takes over, is told both ways
+            self._p_dense, self._osqp_p_stale = p_dense, True
+        try:
+            answer = self._daqp_solve(q, lo, hi, warm_start) if self.solver == "daqp" else ""
+            if isinstance(answer, str):  # OSQP alone, or DAQP's answer could not be used (why)
+                if answer:
+                    log.warning("MPC: %s; solving with OSQP instead", answer)
+                w, y, meta = self._osqp_solve(q, lo, hi, z_prev, warm_start)
+                meta["fallback"] = answer
+            else:
+                w, y, meta = answer
+        finally:
+            if p_dense is not saved:
+                self._p_dense, self._osqp_p_stale = saved, True
         self._x_prev = self._shift(w, self.m)
         self._y_prev = self._shift(y, self.m_move)
         coeffs = w.reshape(self.n, self.m) @ self.e.T  # c_k = E w_k: h2 holds to rounding
-        return self.result(coeffs, self.predict(w, free), z_ref, t0, **meta)
+        if gamma is None:
+            z = self.predict(w, free)
+        else:
+            z = free.copy()
+            z[1:] += gamma @ w
+        return self.result(coeffs, z, z_ref, t0, **meta)
+
+    def _first_move_terms(self, first_input: tuple[np.ndarray, np.ndarray],
+                          free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gamma (N, d_z, N m) with the first move's input M c_0 + o, and the free response with o's part."""
+        mat, off = (np.asarray(v, dtype=float) for v in first_input)
+        if mat.shape != (self.p, self.p) or off.shape != (self.p,) or not (np.all(np.isfinite(mat))
+                                                                           and np.all(np.isfinite(off))):
+            raise ValueError(f"first_input must be a finite ({self.p}, {self.p}) matrix and ({self.p},) offset")
+        n, m = self.n, self.m
+        gamma = np.zeros((n, self.d_z, self.nv))
+        for k in range(1, n + 1):
+            for j in range(k):  # move j acts through A^(k-1-j) B G
+                gamma[k - 1, :, j * m:(j + 1) * m] = self.ms[:, (k - 1 - j) * m:(k - j) * m]
+        g0 = (mat / self.u_scale[:, None]) @ self.e  # model input per mm of the first move's free terms
+        b0 = self.b @ g0
+        o0 = self.b @ (off / self.u_scale)
+        free = free.copy()
+        for k in range(1, n + 1):
+            gamma[k - 1, :, :m] = b0
+            free[k] += o0
+            b0, o0 = self.a @ b0, self.a @ o0
+        return gamma, free
 
     def _osqp_solve(
         self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_prev: np.ndarray | None, warm_start: bool

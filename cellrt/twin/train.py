@@ -41,7 +41,7 @@ from msgspec import Meta, Struct
 
 from cellrt import __version__
 from cellrt.errors import BadInput
-from cellrt.twin import chebyshev, dmdc, pod
+from cellrt.twin import chebyshev, dead_zone, dmdc, pod
 from cellrt.twin.dataset import Dataset
 from cellrt.twin.lift import Twin
 
@@ -105,6 +105,11 @@ class TrainConfig(Struct, kw_only=True, forbid_unknown_fields=True):
     # toolpath fits chord slopes; of the effective one, the response beyond yield. 0: the raw toolpath.
     # A plan that runs such a twin plans with this threshold unless its `[mpc] threshold_mm` names a prior.
     input_threshold_mm: NonNeg = 0.0
+    # "scaled": the shape-preserving dead zone above, one threshold for the whole toolpath.
+    # "local": the dead zone point by point, each point's threshold raised by input_hardening x what
+    # that point already formed in the part's earlier cycles (cellrt/twin/dead_zone.py).
+    input_model: Literal["scaled", "local"] = "scaled"
+    input_hardening: NonNeg = 0.0
     seed: int = 0
     threads: PosInt = 1
     stability: Literal["exact", "lagged"] = "lagged"
@@ -221,9 +226,13 @@ def check_sizes(data: Dataset, cfg: TrainConfig) -> None:
         )
 
 
-def effective_inputs(u_mm: np.ndarray, threshold_mm: float) -> np.ndarray:
+def effective_inputs(u_mm: np.ndarray, threshold_mm: float, model: str = "scaled",
+                     hardening: float = 0.0) -> np.ndarray:
     """The twin's inputs (Chebyshev coefficients, mm) of toolpaths (..., 20): their part beyond
-    the threshold (shape kept, depth D = max |z| reduced by T; nothing below it)."""
+    the threshold. "scaled": shape kept, depth D = max |z| reduced by T, nothing below it. "local":
+    point by point, with each part's hardening memory ((parts, cycles, 20) in cycle order)."""
+    if model == "local":
+        return dead_zone.part_inputs(u_mm, threshold_mm, hardening)
     c = chebyshev.fit(u_mm)
     if threshold_mm <= 0.0:
         return c
@@ -243,7 +252,7 @@ def fit_replicate(
 
     check_sizes(data, cfg)
     train_idx, val_idx = split(data.n_parts, cfg.val_parts, cfg.seed, replicate)
-    C = effective_inputs(data.U, cfg.input_threshold_mm)  # (parts, N, 5) mm
+    C = effective_inputs(data.U, cfg.input_threshold_mm, cfg.input_model, cfg.input_hardening)  # (parts, N, 5) mm
     pca = pod.fit(data.X[train_idx], cfg.n_modes, center=cfg.pca_center)
     xt = pca.project(data.X)
     # Unit std per PCA mode, unit RMS per Chebyshev term, floored so a mode/term that never

@@ -211,9 +211,11 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
 # The planning methods a battery compares: the plan as shipped, and the paper's method (the twin
 # trained on the paper's DOE, aim at the target, RLS of the whole B on the paper's triggers with
 # P0 = p0 I, the toolpath as the twin's input, no change bound, no stop short of the tolerance) on
-# the same plan otherwise.
+# the same plan otherwise. "scaled" is the planner shipped before the local input (one threshold
+# for the whole toolpath, its coverage twin, no finishing move), for comparison (not in the bench).
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
+    "scaled": {"job": {"twin": "twins/coverage-scaled.twin.npz"}, "mpc": {"finish_within_mm": None}},
     "paper": {
         "job": {"stop_without_gain_mm": None, "twin": "twins/paper-doe.twin.npz"},
         "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None, "r": 1e-5},

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cellrt.threshold import depth_mm
+from cellrt.twin import dead_zone
 from cellrt.twin.lift import Twin
 
 SCATTER_MM = 0.5  # the cycle-to-cycle scatter of a tracker (the paper's repeatability: 99 % within 1.5 mm)
@@ -89,3 +90,67 @@ class GainEstimate:
             cost = cost + ((g - 1.0) / self.gain_sigma) ** 2
         i = int(np.argmin(cost))
         return float(g[i]), float(T_GRID_MM[i])
+
+
+LOCAL_T_GRID_MM = np.arange(0.0, 20.25, 0.25)
+
+
+@dataclass
+class LocalGainEstimate:
+    """The gain and the fresh strip's threshold T_0 for a twin of the local input (cellrt/twin/dead_zone.py).
+
+    The same fit as `GainEstimate`, with the predicted change of each measured cycle k taken at the
+    input the local model gives for candidate T_0: the part's whole toolpath history up to k (every
+    cycle that ran, measured into the fit or not) sets each point's hardening memory, so dp_k
+    depends on T_0 through the earlier cycles too. dp_k(T_0) = predict_0(x_k, e_k(T_0)) - free_k,
+    exact for each T_0 on the grid (no linearity in the move's scale assumed); g in closed form."""
+
+    base: Twin
+    hardening: float
+    lo: float = 0.3
+    hi: float = 3.0
+    threshold_prior_mm: float = 0.0
+    forgetting: float = 0.7
+    gain_sigma: float | None = None
+    threshold_sigma_mm: float = THRESHOLD_SIGMA_MM
+    samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (dp over the grid, dm)
+    gain: float = 1.0
+    threshold_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.threshold_mm = self.threshold_prior_mm
+
+    def add(self, x_prev_mm: np.ndarray, toolpaths_mm: list[np.ndarray], x_meas_mm: np.ndarray) -> bool:
+        """One measured cycle: the shape before it, every toolpath the part ran up to and including
+        this cycle's (20 points each, in order), the shape after. Returns whether it changed the estimate."""
+        if not toolpaths_mm or not np.any(toolpaths_mm[-1]):
+            return False
+        history = np.asarray(toolpaths_mm, dtype=float)  # (k, 20)
+        eff = dead_zone.part_inputs(history, LOCAL_T_GRID_MM, self.hardening)[:, -1, :]  # (grid, 5)
+        z = self.base.lift(np.asarray(x_prev_mm, dtype=float))
+        free = self.base.decode(self.base.step(z, np.zeros(eff.shape[-1])))
+        dp = self.base.decode(self.base.step(z[None, :], eff)) - free  # (grid, 8)
+        self.samples.append((dp, np.asarray(x_meas_mm, dtype=float) - free))
+        self.gain, self.threshold_mm = self.fit()
+        return True
+
+    def fit(self) -> tuple[float, float]:
+        n = len(self.samples)
+        w = self.forgetting ** (n - 1 - np.arange(n))
+        dp = np.stack([s[0] for s in self.samples], axis=1)  # (grid, n, 8)
+        dm = np.stack([s[1] for s in self.samples])  # (n, 8)
+        pp = (dp * dp).sum(axis=2)  # (grid, n)
+        pm = (dp * dm[None]).sum(axis=2)
+        mm = (dm * dm).sum(axis=1)  # (n,)
+        num = (w * pm).sum(axis=1)
+        den = (w * pp).sum(axis=1)
+        k = 0.0 if self.gain_sigma is None else (SCATTER_MM / self.gain_sigma) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where(den + k > 1e-12, (num + k) / (den + k), 1.0)
+        g = np.clip(g, self.lo, self.hi)
+        resid = (w * (mm - 2.0 * g[:, None] * pm + g[:, None] ** 2 * pp)).sum(axis=1)
+        cost = resid / SCATTER_MM**2 + ((LOCAL_T_GRID_MM - self.threshold_prior_mm) / self.threshold_sigma_mm) ** 2
+        if self.gain_sigma is not None:
+            cost = cost + ((g - 1.0) / self.gain_sigma) ** 2
+        i = int(np.argmin(cost))
+        return float(g[i]), float(LOCAL_T_GRID_MM[i])

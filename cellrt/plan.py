@@ -116,6 +116,10 @@ class MpcSection(_S, kw_only=True):
     # With a value: a move whose tracker predicted to move most changed less than this formed
     # nothing, and the threshold is raised to its depth (None: the prior stays).
     threshold_formed_mm: PosMm | None = None
+    # With a value and a twin of the local input (cellrt/twin/dead_zone.py): the toolpath that
+    # minimises the predicted largest tracker error (cellrt/finish.py) runs instead of the MPC's
+    # first move when it predicts every tracker within this of its target and better than the MPC's.
+    finish_within_mm: PosMm | None = None
 
 
 class EnvelopeSection(_S, kw_only=True):

@@ -397,7 +397,7 @@ def test_the_default_twin_is_the_coverage_campaigns_and_fits_the_shipped_plans()
     runtime (plans/twins/README.md has the command that reproduces it), reproducibly, beyond the
     forming threshold, and usable by every shipped job plan."""
     from cellrt.cycle.controller import check_twin_fits, input_threshold_mm
-    from cellrt.twin import twinfile
+    from cellrt.twin import dead_zone, twinfile
 
     path = ROOT / "plans" / "twins" / "default.twin.npz"
     twin = twinfile.load(path)
@@ -408,10 +408,16 @@ def test_the_default_twin_is_the_coverage_campaigns_and_fits_the_shipped_plans()
     assert sorted(names) == sorted(f"doe-coverage#part{k}" for k in range(160))
     assert head["metrics"]["replicates"]["count"] == 15
     assert input_threshold_mm(twin) == 6.0
+    assert dead_zone.InputModel.of(head) == dead_zone.InputModel("local", 6.0, 0.1)
     readme = (ROOT / "plans" / "twins" / "README.md").read_text()
     import hashlib
 
     # The README's reproduction command names the file it makes by its bytes' sha256.
     assert hashlib.sha256(path.read_bytes()).hexdigest()[:16] in readme and "--campaign-id doe-coverage" in readme
+    # The twin of the one-threshold planner (the battery's method "scaled") is the same campaign's.
+    scaled = twinfile.load(ROOT / "plans" / "twins" / "coverage-scaled.twin.npz")
+    assert dead_zone.InputModel.of(scaled.header) == dead_zone.InputModel("scaled", 6.0)
+    assert scaled.header["data"] == head["data"]  # the same parts, the same split
+    assert hashlib.sha256((ROOT / "plans" / "twins" / "coverage-scaled.twin.npz").read_bytes()).hexdigest()[:16] in readme
     for plan in ("moderate-deformation", "large-deformation"):
         check_twin_fits(load_plan(ROOT / "plans" / f"{plan}.toml"), twin, str(path))

@@ -64,8 +64,10 @@ def test_learning_raises_the_threshold_only_after_a_move_that_formed_nothing():
 
 @pytest.fixture(scope="module")
 def setup():
+    """The shipped plan with the coverage twin of the one-threshold (scaled) input: this module is
+    about that planner (the local one, the default twin's: tests/test_local_input.py)."""
     plan = planlib.load(ROOT / "plans" / "large-deformation.toml")
-    return plan, twinfile.load(plan.twin_path)
+    return plan, twinfile.load(ROOT / "plans" / "twins" / "coverage-scaled.twin.npz")
 
 
 def _controller(plan, twin, share: float = 1.0, **mpc) -> FormingController:

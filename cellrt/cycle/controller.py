@@ -21,18 +21,19 @@ from typing import Any
 
 import numpy as np
 
-from cellrt import approach, gain
+from cellrt import approach, finish, gain
 from cellrt import messages as m
 from cellrt import threshold as thr
 from cellrt.errors import BadInput
 from cellrt.planning import CondensedMpc, MpcLimits, MpcResult, MpcWeights
 from cellrt.safety import toolpath_problem
-from cellrt.twin import chebyshev
+from cellrt.twin import chebyshev, dead_zone
 from cellrt.twin.lift import Twin
 from cellrt.twin.rls import Decision, Rls, RlsConfig, decide
 
 SCALE_ITERATIONS = 4  # solves of the bound-scale fixed point (cellrt/cycle/controller.py, solve)
 SCALE_TOLERANCE = 0.01
+LOCAL_ITERATIONS = 6  # linearisations of the local input map per plan (cellrt/cycle/controller.py, solve_local)
 
 
 def make_mpc(plan: Any, twin: Twin) -> CondensedMpc:
@@ -181,11 +182,21 @@ class FormingController:
         prior = mp.threshold_mm if mp.threshold_mm is not None else (input_threshold_mm(twin) or None)
         self.threshold = None if prior is None else thr.Threshold(prior, mp.threshold_formed_mm)
         self.u_effective: np.ndarray | None = None  # what the twin was given for the applied move
+        # A twin of the local input (cellrt/twin/dead_zone.py): the threshold is the fresh strip's,
+        # each point's rises with what that point formed; the toolpaths the part ran set it.
+        self.input_model = dead_zone.InputModel.of(twin.header)
+        self.local = self.input_model.kind == "local" and self.threshold is not None
+        self.toolpaths_run: list[np.ndarray] = []  # (20,) each, cycles 1.. in order
         a = plan.adaptation
-        self.gain = (gain.GainEstimate(twin, a.gain_min, a.gain_max, prior or 0.0,
-                                       gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
-                                       forgetting=a.gain_forgetting)
-                     if a.mode == "gain" else None)
+        self.gain: gain.GainEstimate | gain.LocalGainEstimate | None = None
+        if a.mode == "gain" and self.local:
+            self.gain = gain.LocalGainEstimate(twin, self.input_model.hardening, a.gain_min, a.gain_max, prior or 0.0,
+                                               gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
+                                               forgetting=a.gain_forgetting)
+        elif a.mode == "gain":
+            self.gain = gain.GainEstimate(twin, a.gain_min, a.gain_max, prior or 0.0,
+                                          gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
+                                          forgetting=a.gain_forgetting)
 
     # --- measurements ---------------------------------------------------------------------
 
@@ -264,6 +275,8 @@ class FormingController:
                 z_ref = self.twin.lift(approach.reference(self.x, self.target, rho))
                 res = self.solve(z0, z_ref, prev)
                 u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
+        if self.local and mp.finish_within_mm is not None and self.last_rel_error is not None:
+            u, u_eff = self.finish(z0, u, u_eff, prev)
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
         z1 = self.twin.step(z0, u_eff)
@@ -287,6 +300,8 @@ class FormingController:
         leans on a coefficient's bound is pulled back by the deepening and forms far less than
         planned, cycle after cycle (a stall). The change bound's rows are not cones through 0:
         with one, the deepening's pull-back alone keeps what runs inside."""
+        if self.local:
+            return self.solve_local(z0, z_ref, prev)
         res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
         if self.threshold is None or self.threshold.mm <= 0.0 or self.plan.mpc.max_change_mm is not None:
             return res
@@ -302,12 +317,63 @@ class FormingController:
             res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start, bound_scale=scale)
         return res
 
+    def point_thresholds(self) -> np.ndarray:
+        """T(y) of the local input model now: the fresh strip's estimate, raised where the part formed."""
+        assert self.threshold is not None
+        run = np.asarray(self.toolpaths_run, dtype=float).reshape(-1, chebyshev.N_POINTS)
+        return dead_zone.thresholds(run, self.threshold.mm, self.input_model.hardening)
+
+    def solve_local(self, z0: np.ndarray, z_ref: np.ndarray, prev: np.ndarray | None) -> MpcResult:
+        """The plan whose first move is the toolpath that runs, through the local input map.
+
+        The map from a toolpath to the twin's input is piecewise linear (cellrt/twin/dead_zone.py):
+        exact, on the set of points beyond their threshold, as M c + o. So: plan the effective
+        moves, deepen the first by the threshold at its deepest point as the first guess, then plan
+        again with the first move's input linearised at the guess, and again at that plan's first
+        move, until the set of points beyond their threshold stays the same (then the plan is
+        exact for the map), or `LOCAL_ITERATIONS` solves. The first move's limits are those of the
+        toolpath that runs; the later moves are the model's inputs (they never run as planned)."""
+        t = self.point_thresholds()
+        res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start)
+        v = res.first_coeffs_mm
+        z = chebyshev.evaluate(v)
+        i = int(np.argmax(np.abs(z)))
+        if abs(z[i]) <= 1e-9:
+            return res  # no pass planned
+        guess = v * (abs(z[i]) + t[i]) / abs(z[i])
+        for _ in range(LOCAL_ITERATIONS):
+            key = _piece(guess, t)
+            res = self.mpc.solve(z0, z_ref, z_prev_mm=prev, warm_start=self.warm_start,
+                                 first_input=dead_zone.linearize(guess, t))
+            guess = res.first_coeffs_mm
+            if np.array_equal(_piece(guess, t), key):
+                break
+        return res
+
+    def finish(self, z0: np.ndarray, u: np.ndarray, u_eff: np.ndarray,
+               prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The MPC's first move, or the finishing move (cellrt/finish.py) where that one predicts
+        every tracker within `finish_within_mm` of its target and a smaller largest error."""
+        t = self.point_thresholds()
+        lo, hi = self.mpc.bounds(self.mpc._z_prev(prev))
+        m = self.mpc.m_move
+        cand = finish.finishing_move(self.twin, z0, self.target, t, u, self.mpc.e, self.mpc.row_g, lo[:m], hi[:m])
+        if cand is None:
+            return u, u_eff
+        mpc_err = float(np.max(np.abs(self.twin.decode(self.twin.step(z0, u_eff)) - self.target)))
+        if cand[2] < self.plan.mpc.finish_within_mm and cand[2] < mpc_err:
+            return cand[0], dead_zone.effective(cand[0], t)
+        return u, u_eff
+
     def applied_move(self, planned: np.ndarray, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """The move to run and the twin's input for it: the plan's first move itself, or (with a
-        forming threshold) its dead-zone inverse kept inside the first move's limits."""
+        forming threshold) its dead-zone inverse kept inside the first move's limits; with the local
+        input, the plan's first move is what runs, and its input is the map's (exact)."""
         planned = np.asarray(planned, dtype=float)
         if self.threshold is None:
             return planned, planned
+        if self.local:
+            return planned, dead_zone.effective(planned, self.point_thresholds())
         lo, hi = self.mpc.bounds(self.mpc._z_prev(z_prev))
         m = self.mpc.m_move
         u = thr.deepen(planned, self.threshold.mm, self.mpc.row_g, lo[:m], hi[:m])
@@ -316,6 +382,8 @@ class FormingController:
     def begin_cycle(self) -> int:
         """The planned move is about to run: from here on everything belongs to the next cycle."""
         self.cycle += 1
+        if self.toolpath_applied is not None:
+            self.toolpaths_run.append(np.asarray(self.toolpath_applied, dtype=float))
         return self.cycle
 
     def update(self) -> Update:
@@ -333,7 +401,11 @@ class FormingController:
         if self.gain is not None:
             # The gain and the threshold from the job's measured cycles (cellrt/gain.py), on the
             # plan's triggers as RLS, so that the update is logged with the trigger that fired.
-            if self.adapt and d.update and self.gain.add(self.x_prev, self.u_applied, self.x):
+            added = (self.adapt and d.update
+                     and (self.gain.add(self.x_prev, self.toolpaths_run, self.x)
+                          if isinstance(self.gain, gain.LocalGainEstimate)
+                          else self.gain.add(self.x_prev, self.u_applied, self.x)))
+            if added:
                 b = self.gain.gain * self.base_twin.B
                 out.delta_b = b - self.twin.B
                 self.rls.B = b
@@ -348,7 +420,7 @@ class FormingController:
             # What the twin was told the move does beyond the threshold; a move that formed nothing
             # says only that the threshold is deeper (no information on the gain).
             u_model = self.u_effective
-            learned = (self.adapt and self.threshold.formed_mm is not None
+            learned = (self.adapt and not self.local and self.threshold.formed_mm is not None
                        and self.threshold.learn(self.u_applied, self.x_prev, self.pred, self.x))
             if learned or not u_model.any():
                 return out
@@ -369,6 +441,10 @@ class FormingController:
         self.pred = np.asarray(predicted_mm, dtype=float)
         self.u_applied = np.asarray(coeffs_mm, dtype=float)
         self.toolpath_applied = np.asarray(toolpath_mm, dtype=float)
+        if self.threshold is not None:  # the input it was, before its own hardening
+            self.u_effective = (dead_zone.effective(self.u_applied, self.point_thresholds()) if self.local
+                                else thr.effective(self.u_applied, self.threshold.mm))
+        self.toolpaths_run.append(self.toolpath_applied)
 
     def restore(self, r: Restored) -> None:
         """The state after a log's last completed cycle, with the planner's history replayed.
@@ -381,6 +457,7 @@ class FormingController:
             if b.shape != self.base_twin.B.shape:
                 raise ValueError(f"B in the log is {b.shape}, the twin's is {self.base_twin.B.shape}")
         self.cycle = r.cycle
+        self.toolpaths_run = [np.asarray(tp, dtype=float) for tp in r.toolpaths_mm[1:r.cycle + 1] if tp is not None]
         self.x = np.asarray(r.measured_mm[-1], dtype=float)
         self.x0 = np.asarray(r.measured_mm[0], dtype=float)
         self.x_prev = np.asarray(r.measured_mm[-2], dtype=float) if len(r.measured_mm) > 1 else None
@@ -399,7 +476,9 @@ class FormingController:
             # The gain and the threshold are fitted to every updated cycle: the same cycles again.
             for k in sorted(r.b_after):
                 tp = r.toolpaths_mm[k] if 0 < k < len(r.toolpaths_mm) else None
-                if tp is not None:
+                if tp is not None and isinstance(self.gain, gain.LocalGainEstimate):
+                    self.gain.add(r.measured_mm[k - 1], self.toolpaths_run[:k], r.measured_mm[k])
+                elif tp is not None:
                     self.gain.add(r.measured_mm[k - 1], chebyshev.fit(np.asarray(tp, dtype=float)), r.measured_mm[k])
             if self.threshold is not None:
                 self.threshold.mm = self.gain.threshold_mm
@@ -408,3 +487,10 @@ class FormingController:
             if r.p is not None:
                 self.rls.P = r.p.copy()
             self.rls.updates = r.rls_updates
+
+
+def _piece(coeffs_mm: np.ndarray, thresholds_mm: np.ndarray) -> np.ndarray:
+    """Which piece of the local input map a toolpath is on: per point, -1 / 0 / +1 (beyond its
+    threshold downward, inside the dead zone, beyond it upward)."""
+    z = chebyshev.evaluate(np.asarray(coeffs_mm, dtype=float))
+    return np.sign(z) * (np.abs(z) > thresholds_mm)

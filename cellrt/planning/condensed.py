@@ -224,7 +224,8 @@ class CondensedMpc(_Problem):
             e = free[1:] - z_ref
             qk = np.vstack([np.tile(self.q, (self.n - 1, 1)), self.qn[None, :]])  # (N, d_z)
             q = 2.0 * np.einsum("kdv,kd->v", gamma, qk * e)
-            h = np.einsum("kdv,kd,kdw->vw", gamma, qk, gamma) + np.kron(np.eye(self.n), self.r_w)
+            root = gamma * np.sqrt(qk)[:, :, None]
+            h = np.tensordot(root, root, axes=([0, 1], [0, 1])) + np.kron(np.eye(self.n), self.r_w)
             p_dense = np.ascontiguousarray(h + h.T)  # 2 H, exactly symmetric
         lo, hi = self.bounds(z_prev)
         if bound_scale != 1.0:

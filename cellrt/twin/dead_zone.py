@@ -33,7 +33,6 @@ import numpy as np
 
 from cellrt.twin import chebyshev
 
-
 MODELS = ("raw", "scaled", "local")
 
 

@@ -176,6 +176,7 @@ class FormingController:
         self.u_applied: np.ndarray | None = None
         self.toolpath_applied: np.ndarray | None = None
         self.last_rel_error: float | None = None  # the twin's last relative prediction error (approach)
+        self.last_model_error_mm: float | None = None  # the twin's last max |measured - predicted|
         mp = plan.mpc
         # The forming threshold's estimate (cellrt/threshold.py), its prior the plan's or, if the plan
         # names none, the one the twin's inputs were trained beyond; None: the twin's input is the toolpath.
@@ -230,8 +231,9 @@ class FormingController:
 
         Overshot: every tracker out of tolerance is past its target in the direction it moved from
         the initial shape; passes only bend further. No gain: the next plan's predicted max |x - r|
-        is neither within the tolerance nor at least `scatter_mm` better than now (the plan is made
-        and forgotten: the planner is cold, so the pass planned next, if any, is the same)."""
+        is neither within the tolerance nor better than now by at least `scatter_mm` and the twin's
+        last prediction error (a predicted gain inside what the twin got wrong last is no gain; the
+        plan is made and forgotten: the planner is cold, so the pass planned next, if any, is the same)."""
         assert self.x is not None and self.x0 is not None
         tol = self.plan.job.tolerance_mm
         off = np.abs(self.x - self.target) >= tol
@@ -246,7 +248,9 @@ class FormingController:
             self.pred, self.u_applied, self.toolpath_applied, self.u_effective = kept
         predicted = float(np.max(np.abs(move.predicted_mm - self.target)))
         # A pass predicted to end within the tolerance is worth running, however small its gain.
-        if predicted >= tol and self.max_error_mm() - predicted < scatter_mm:
+        # The gain must also beat the twin's last prediction error: a gain inside it is not one.
+        margin = max(scatter_mm, self.last_model_error_mm or 0.0)
+        if predicted >= tol and self.max_error_mm() - predicted < margin:
             return "no_gain"
         return ""
 
@@ -275,7 +279,7 @@ class FormingController:
                 z_ref = self.twin.lift(approach.reference(self.x, self.target, rho))
                 res = self.solve(z0, z_ref, prev)
                 u, u_eff = self.applied_move(res.first_coeffs_mm, prev)
-        if self.local and mp.finish_within_mm is not None and self.last_rel_error is not None:
+        if self.local and mp.finish_within_mm is not None and self.x_prev is not None:
             u, u_eff = self.finish(z0, u, u_eff, prev)
         tp = toolpath_message(u, job_id, self.cycle + 1)
         problem = toolpath_problem(tp, self.plan.envelope.z_min_mm, self.plan.envelope.z_max_mm)
@@ -392,6 +396,7 @@ class FormingController:
         a = self.plan.adaptation
         d = decide(self.x, self.pred, self.x_prev, a.error_trigger_mm, a.stagnation_mm)
         self.last_rel_error = approach.relative_error(self.x_prev, self.pred, self.x, self.plan.job.tolerance_mm)
+        self.last_model_error_mm = float(np.max(np.abs(self.x - self.pred)))
         out = Update(self.cycle, d)
         limit = self.plan.motion.max_model_error_mm
         if limit is not None and d.max_error_mm > limit:
@@ -466,6 +471,7 @@ class FormingController:
         if self.x_prev is not None and r.last_predicted_mm is not None:
             self.last_rel_error = approach.relative_error(self.x_prev, r.last_predicted_mm, self.x,
                                                           self.plan.job.tolerance_mm)
+            self.last_model_error_mm = float(np.max(np.abs(self.x - np.asarray(r.last_predicted_mm, dtype=float))))
         for j, x in enumerate(r.measured_mm[:-1]):
             if j in r.b_after:
                 self.set_b(r.b_after[j])

@@ -12,7 +12,8 @@
   solver, meets the envelope exactly, so the same plan on it never becomes infeasible: that is
   checked too.
 - The twin's prediction off the measurement by more than [motion] max_model_error_mm = 0.5 mm
-  (the stiffer coupon is ~4 mm off in cycle 1): the update of cycle 1 faults.
+  (the stiffer coupon's second cycle is ~0.9 mm off): the update of that cycle faults, and the
+  cycle is not accepted.
 
 Each: exit 1, a Fault from the runtime with its cause, the arm commanded to stop, a complete
 log with the CycleRecords of the finished cycles. Fast (--speed 0).
@@ -93,5 +94,6 @@ def test_twin_prediction_off_the_measurement(tmp_path):
     out = run_device_fault(tmp_path, {FORCE_LIMIT: "force_limit_n = 400.0\nmax_model_error_mm = 0.5"})
     fault = check_job_faulted(out, "the twin's prediction is")
     assert "(limit 0.5 mm)" in fault["cause"] and fault["state"] == "update", fault
-    assert out.cycle_records() == [0]  # cycle 1 was formed and measured, but not accepted
-    assert len(out.log["Snapshot"]) >= 2
+    # The cycle whose update faulted was formed and measured (its snapshot is there), not accepted.
+    formed = len(out.log["Snapshot"]) - 1
+    assert formed >= 1 and out.cycle_records() == list(range(formed)), (formed, out.cycle_records())

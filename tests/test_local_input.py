@@ -199,3 +199,46 @@ def test_a_scaled_twin_keeps_the_scaled_planner(setup):
     ctl.observe(np.zeros(8))
     ctl.plan_next()
     assert ctl.toolpaths_run == []
+
+
+def test_the_controller_runs_the_finishing_move_only_when_it_predicts_the_target_within_its_bound(setup):
+    plan, twin = setup
+    target = np.asarray(plan.target.deflection_mm)
+    x = target + np.array([0, 0, 0, 0.3, 0.9, 1.6, 2.2, 2.8])  # short of the target, more at the tip
+    for within, expect_finish in ((0.5, True), (1e-3, False)):
+        p = copy.deepcopy(plan)
+        p.mpc.finish_within_mm = within
+        ctl = FormingController(p, twin, True)
+        ctl.observe(x - 5.0)
+        ctl.observe(x)  # one move measured
+        z0 = twin.lift(x)
+        t = ctl.point_thresholds()
+        poor = _path(-12.0, 3.0, 0.0, 0.0)  # a move the MPC might have made: well past the tip's target
+        poor_eff = dead_zone.effective(poor, t)
+        u, u_eff = ctl.finish(z0, poor, poor_eff, None)
+        err = float(np.max(np.abs(twin.decode(twin.step(z0, u_eff)) - target)))
+        if expect_finish:
+            assert not np.allclose(u, poor) and err < within
+            np.testing.assert_allclose(u_eff, dead_zone.effective(u, t), atol=1e-12)
+        else:
+            np.testing.assert_array_equal(u, poor)
+
+
+def test_no_pass_whose_predicted_gain_is_inside_the_twins_last_error(setup):
+    """A predicted gain above the scatter but below what the twin got wrong last is no gain."""
+    plan, twin = setup
+    p = copy.deepcopy(plan)
+    p.job.tolerance_mm = 0.05  # out of reach: no pass is predicted to end within it
+    ctl = FormingController(p, twin, True)
+    x0 = np.zeros(8)
+    ctl.observe(x0)
+    ctl.observe(0.97 * np.asarray(p.target.deflection_mm))
+    ctl.cycle = 1
+    kept = (ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective)
+    gain_predicted = ctl.max_error_mm() - float(np.max(np.abs(ctl.plan_next().predicted_mm - ctl.target)))
+    ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective = kept
+    assert gain_predicted > p.job.stop_without_gain_mm  # the scatter alone would let it run
+    ctl.last_model_error_mm = 0.0
+    assert ctl.no_gain(p.job.stop_without_gain_mm) == ""
+    ctl.last_model_error_mm = gain_predicted + 0.1
+    assert ctl.no_gain(p.job.stop_without_gain_mm) == "no_gain"

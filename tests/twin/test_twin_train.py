@@ -171,3 +171,22 @@ def test_a_twin_trained_beyond_a_threshold_says_so_and_plans_default_to_it(tmp_p
     assert FormingController(silent, twin, True).threshold.mm == 6.0
     assert FormingController(plan, twin, True).threshold.mm == plan.mpc.threshold_mm  # the plan's prior wins
     assert FormingController(silent, dataclasses.replace(twin, header={}), True).threshold is None
+
+
+def test_a_twin_of_the_local_input_is_trained_on_it_and_says_so() -> None:
+    import dataclasses
+
+    from cellrt.twin import dead_zone
+
+    data = dataset.synthetic(20, 6, seed=2)
+    cfg = train.config_from(TINY | {"epochs": 2, "val_parts": 4, "input_threshold_mm": 6.0,
+                                    "input_model": "local", "input_hardening": 0.1})
+    # The inputs: each part's toolpaths in cycle order through the local map, memory per part.
+    c = train.effective_inputs(data.U, 6.0, "local", 0.1)
+    np.testing.assert_allclose(c[3], dead_zone.part_inputs(data.U[3], 6.0, 0.1))
+    assert not np.allclose(c, train.effective_inputs(data.U, 6.0))  # not the one-threshold input
+    run = train.train(data, cfg, replicates=1)
+    twin = dataclasses.replace(run.saved.twin, header=run.header)
+    assert dead_zone.InputModel.of(twin.header) == dead_zone.InputModel("local", 6.0, 0.1)
+    with pytest.raises(BadInput, match="input_model"):
+        train.config_from(TINY | {"input_model": "global"})

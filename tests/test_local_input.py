@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from forming_runs import formed_history
 
 from cellrt import finish, gain
 from cellrt import plan as planlib
@@ -147,17 +148,7 @@ def test_a_restored_local_controller_has_the_same_memory_estimate_and_next_move(
     plan, twin = setup
     plant = _stiff_plant(plan, 3)
     ctl = FormingController(plan, twin, True)
-    ctl.observe(plant.deflection_mm())
-    measured, toolpaths, b_after = [ctl.x.copy()], [None], {}
-    for _ in range(2):
-        move = ctl.plan_next()
-        ctl.begin_cycle()
-        plant.run_cycle(move.toolpath_mm)
-        ctl.observe(plant.deflection_mm())
-        if ctl.update().updated:
-            b_after[ctl.cycle] = ctl.twin.B.copy()
-        measured.append(ctl.x.copy())
-        toolpaths.append(move.toolpath_mm.copy())
+    measured, toolpaths, b_after = formed_history(ctl, plant, 2)
     back = FormingController(plan, twin, True)
     back.restore(Restored(cycle=2, measured_mm=measured, last_toolpath_mm=toolpaths[-1], last_predicted_mm=ctl.pred,
                           b_after=b_after, b=ctl.twin.B.copy(), toolpaths_mm=toolpaths))

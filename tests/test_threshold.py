@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from forming_runs import formed_history
 
 from cellrt import gain
 from cellrt import plan as planlib
@@ -276,17 +277,7 @@ def test_a_restored_controller_has_the_same_gain_threshold_and_next_move(setup):
     plan, twin = setup
     plant = Plant(PlantParams.from_dict({k: v for k, v in plan.fake.items() if k != "seed"}, "fake"), seed=3, coupon=0)
     ctl = FormingController(plan, twin, True)
-    ctl.observe(plant.deflection_mm())
-    measured, toolpaths, b_after = [ctl.x.copy()], [None], {}
-    for _ in range(3):
-        move = ctl.plan_next()
-        ctl.begin_cycle()
-        plant.run_cycle(move.toolpath_mm)
-        ctl.observe(plant.deflection_mm())
-        if ctl.update().updated:
-            b_after[ctl.cycle] = ctl.twin.B.copy()
-        measured.append(ctl.x.copy())
-        toolpaths.append(move.toolpath_mm.copy())
+    measured, toolpaths, b_after = formed_history(ctl, plant, 3)
     assert len(b_after) >= 2 and ctl.gain.gain != 1.0
     back = FormingController(plan, twin, True)
     back.restore(Restored(cycle=3, measured_mm=measured, last_toolpath_mm=toolpaths[-1], last_predicted_mm=ctl.pred,

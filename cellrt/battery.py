@@ -215,7 +215,8 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
 # for the whole toolpath, its coverage twin, no finishing move), for comparison (not in the bench).
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
-    "scaled": {"job": {"twin": "twins/coverage-scaled.twin.npz"}, "mpc": {"finish_within_mm": None}},
+    "scaled": {"job": {"twin": "twins/coverage-scaled.twin.npz"}, "mpc": {"finish_within_mm": None},
+               "adaptation": {"gain_forgetting": 0.5}},
     "paper": {
         "job": {"stop_without_gain_mm": None, "twin": "twins/paper-doe.twin.npz"},
         "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None, "r": 1e-5},

@@ -52,7 +52,7 @@ class JobSection(_S, kw_only=True):
     # With a value (the cycle scatter, mm): stop short of the tolerance when no pass can help, i.e.
     # every tracker still out of tolerance is past its target (a bent strip cannot be bent back), or
     # the next planned pass is predicted to improve max |x - r| by less than this or than the twin's
-    # last prediction error (max |measured - predicted| of the last cycle).
+    # error on it (its last relative error times the pass's predicted change).
     stop_without_gain_mm: PosMm | None = None
 
 

@@ -568,7 +568,7 @@ class Runtime(CycleModel):
         elif stop.reason == "no_gain":
             self.progress(f"cycle {self.cycle}: max error {stop.max_error_mm:.2f} mm, no pass is predicted to improve "
                           f"it by {self.plan.job.stop_without_gain_mm} mm (the cycle scatter) and by the twin's "
-                          f"last prediction error ({self.ctl.last_model_error_mm or 0.0:.2f} mm): stopping")
+                          "error on it (its last relative error times the pass): stopping")
         return stop.stop
 
     def _plan(self) -> None:

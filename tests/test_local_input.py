@@ -215,8 +215,9 @@ def test_the_controller_runs_the_finishing_move_only_when_it_predicts_the_target
             np.testing.assert_array_equal(u, poor)
 
 
-def test_no_pass_whose_predicted_gain_is_inside_the_twins_last_error(setup):
-    """A predicted gain above the scatter but below what the twin got wrong last is no gain."""
+def test_no_pass_whose_predicted_gain_is_inside_the_twins_error_on_it(setup):
+    """A predicted gain above the scatter but below what the twin would get wrong on this pass (its
+    last relative error times the pass's predicted change) is no gain."""
     plan, twin = setup
     p = copy.deepcopy(plan)
     p.job.tolerance_mm = 0.05  # out of reach: no pass is predicted to end within it
@@ -226,10 +227,14 @@ def test_no_pass_whose_predicted_gain_is_inside_the_twins_last_error(setup):
     ctl.observe(0.97 * np.asarray(p.target.deflection_mm))
     ctl.cycle = 1
     kept = (ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective)
-    gain_predicted = ctl.max_error_mm() - float(np.max(np.abs(ctl.plan_next().predicted_mm - ctl.target)))
+    nxt = ctl.plan_next()
     ctl.pred, ctl.u_applied, ctl.toolpath_applied, ctl.u_effective = kept
+    gain_predicted = ctl.max_error_mm() - float(np.max(np.abs(nxt.predicted_mm - ctl.target)))
+    change = float(np.max(np.abs(nxt.predicted_mm - ctl.x)))
     assert gain_predicted > p.job.stop_without_gain_mm  # the scatter alone would let it run
-    ctl.last_model_error_mm = 0.0
+    ctl.last_rel_error = None  # nothing known of the twin's error: the scatter decides
     assert ctl.no_gain(p.job.stop_without_gain_mm) == ""
-    ctl.last_model_error_mm = gain_predicted + 0.1
+    ctl.last_rel_error = 0.9 * gain_predicted / change
+    assert ctl.no_gain(p.job.stop_without_gain_mm) == ""
+    ctl.last_rel_error = 1.1 * gain_predicted / change
     assert ctl.no_gain(p.job.stop_without_gain_mm) == "no_gain"

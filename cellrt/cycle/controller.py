@@ -176,7 +176,6 @@ class FormingController:
         self.u_applied: np.ndarray | None = None
         self.toolpath_applied: np.ndarray | None = None
         self.last_rel_error: float | None = None  # the twin's last relative prediction error (approach)
-        self.last_model_error_mm: float | None = None  # the twin's last max |measured - predicted|
         mp = plan.mpc
         # The forming threshold's estimate (cellrt/threshold.py), its prior the plan's or, if the plan
         # names none, the one the twin's inputs were trained beyond; None: the twin's input is the toolpath.
@@ -231,9 +230,10 @@ class FormingController:
 
         Overshot: every tracker out of tolerance is past its target in the direction it moved from
         the initial shape; passes only bend further. No gain: the next plan's predicted max |x - r|
-        is neither within the tolerance nor better than now by at least `scatter_mm` and the twin's
-        last prediction error (a predicted gain inside what the twin got wrong last is no gain; the
-        plan is made and forgotten: the planner is cold, so the pass planned next, if any, is the same)."""
+        is neither within the tolerance nor better than now by at least `scatter_mm` and by the
+        twin's last relative prediction error times the pass's predicted change (a predicted gain
+        inside what the twin would get wrong is no gain; the plan is made and forgotten: the planner
+        is cold, so the pass planned next, if any, is the same)."""
         assert self.x is not None and self.x0 is not None
         tol = self.plan.job.tolerance_mm
         off = np.abs(self.x - self.target) >= tol
@@ -248,8 +248,10 @@ class FormingController:
             self.pred, self.u_applied, self.toolpath_applied, self.u_effective = kept
         predicted = float(np.max(np.abs(move.predicted_mm - self.target)))
         # A pass predicted to end within the tolerance is worth running, however small its gain.
-        # The gain must also beat the twin's last prediction error: a gain inside it is not one.
-        margin = max(scatter_mm, self.last_model_error_mm or 0.0)
+        # The gain must also beat the twin's error on this move, as it erred on the last one
+        # (relatively, at the tracker it predicted to move most): a gain inside it is not one.
+        change = float(np.max(np.abs(move.predicted_mm - self.x)))
+        margin = max(scatter_mm, (self.last_rel_error or 0.0) * change)
         if predicted >= tol and self.max_error_mm() - predicted < margin:
             return "no_gain"
         return ""
@@ -396,7 +398,6 @@ class FormingController:
         a = self.plan.adaptation
         d = decide(self.x, self.pred, self.x_prev, a.error_trigger_mm, a.stagnation_mm)
         self.last_rel_error = approach.relative_error(self.x_prev, self.pred, self.x, self.plan.job.tolerance_mm)
-        self.last_model_error_mm = float(np.max(np.abs(self.x - self.pred)))
         out = Update(self.cycle, d)
         limit = self.plan.motion.max_model_error_mm
         if limit is not None and d.max_error_mm > limit:
@@ -471,7 +472,6 @@ class FormingController:
         if self.x_prev is not None and r.last_predicted_mm is not None:
             self.last_rel_error = approach.relative_error(self.x_prev, r.last_predicted_mm, self.x,
                                                           self.plan.job.tolerance_mm)
-            self.last_model_error_mm = float(np.max(np.abs(self.x - np.asarray(r.last_predicted_mm, dtype=float))))
         for j, x in enumerate(r.measured_mm[:-1]):
             if j in r.b_after:
                 self.set_b(r.b_after[j])

@@ -172,7 +172,7 @@ class _Replayer:
 
     def _stopped(self, k: int, err: float, logged_next: bool, reason: str = "") -> None:
         why = {"overshot": "every tracker out of tolerance is past its target",
-               "no_gain": "no pass is predicted to improve the error by the cycle scatter and the twin's last error"}.get(reason) or (
+               "no_gain": "no pass is predicted to improve the error by the cycle scatter and the twin's error on it"}.get(reason) or (
             "tolerance reached" if err < self.plan.job.tolerance_mm else "max cycles reached")
         self.stop = {"after_cycle": k, "reason": why, "max_error_mm": err}
         if logged_next:

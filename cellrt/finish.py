@@ -11,11 +11,11 @@ its target by more than the tolerance. So with a twin of the local input the pla
 
 for the next shape x_1(c) = decode(A z_0 + B e(c)), e the local input map (cellrt/twin/dead_zone.py).
 On one piece of e (the same points beyond their threshold) the map is affine and the decoder is
-linearised at the current point, so each step is a linear program (HiGHS, deterministic); the
-piece is updated from the answer and the step repeated until the piece stays the same. Every
-candidate is scored with the exact map and the twin's own decoder; the best one is returned with
-its predicted shape. The linear program is solved as a QP with a small ridge on the step (DAQP, the
-MPC's solver: exact, and a hundredth of the time HiGHS takes on 5 variables), which also makes its
+linearised at the current point, so each step is a linear program; the piece is updated from the
+answer and the step repeated until the piece stays the same. Every candidate is scored with the
+exact map and the twin's own decoder; the best one is returned with its predicted shape. The
+linear program is solved as a QP with a small ridge on the step (DAQP, the MPC's solver: exact,
+deterministic, and a hundredth of the time HiGHS takes on 5 variables), which also makes its
 answer unique.
 """
 

@@ -74,22 +74,32 @@ class GainEstimate:
         dp = np.stack([s[1] for s in self.samples])  # (n, 8)
         dm = np.stack([s[2] for s in self.samples])
         alpha = np.clip(1.0 - T_GRID_MM[:, None] / depth[None, :], 0.0, None)  # (grid, n)
-        pp = (dp * dp).sum(axis=1)  # (n,)
-        pm = (dp * dm).sum(axis=1)
-        mm = (dm * dm).sum(axis=1)
-        num = (w * alpha * pm).sum(axis=1)
-        den = (w * alpha * alpha * pp).sum(axis=1)
-        # With a prior g ~ N(1, gain_sigma^2) the closed form is the regularised one.
-        k = 0.0 if self.gain_sigma is None else (SCATTER_MM / self.gain_sigma) ** 2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = np.where(den + k > 1e-12, (num + k) / (den + k), 1.0)
-        g = np.clip(g, self.lo, self.hi)
-        resid = (w * (mm - 2.0 * g[:, None] * alpha * pm + (g[:, None] * alpha) ** 2 * pp)).sum(axis=1)
-        cost = resid / SCATTER_MM**2 + ((T_GRID_MM - self.threshold_prior_mm) / self.threshold_sigma_mm) ** 2
-        if self.gain_sigma is not None:
-            cost = cost + ((g - 1.0) / self.gain_sigma) ** 2
-        i = int(np.argmin(cost))
-        return float(g[i]), float(T_GRID_MM[i])
+        # The part beyond T is alpha dp: its products with itself and dm, per candidate T.
+        pp = alpha * alpha * (dp * dp).sum(axis=1)
+        pm = alpha * (dp * dm).sum(axis=1)
+        return grid_fit(pp, pm, (dm * dm).sum(axis=1), w, T_GRID_MM, self)
+
+
+def grid_fit(pp: np.ndarray, pm: np.ndarray, mm: np.ndarray, w: np.ndarray, grid_mm: np.ndarray,
+             est: GainEstimate | LocalGainEstimate) -> tuple[float, float]:
+    """(g, T) of the least cost over the threshold grid, g in closed form for each T.
+
+    pp, pm: (grid, n) the products dp.dp and dp.dm of each cycle's predicted change at each
+    candidate T; mm (n,) dm.dm; w (n,) the recency weights. The cost is the weighted residual in
+    units of the scatter plus the threshold's prior and, with `gain_sigma`, the gain's."""
+    num = (w * pm).sum(axis=1)
+    den = (w * pp).sum(axis=1)
+    # With a prior g ~ N(1, gain_sigma^2) the closed form is the regularised one.
+    k = 0.0 if est.gain_sigma is None else (SCATTER_MM / est.gain_sigma) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(den + k > 1e-12, (num + k) / (den + k), 1.0)
+    g = np.clip(g, est.lo, est.hi)
+    resid = (w * (mm - 2.0 * g[:, None] * pm + g[:, None] ** 2 * pp)).sum(axis=1)
+    cost = resid / SCATTER_MM**2 + ((grid_mm - est.threshold_prior_mm) / est.threshold_sigma_mm) ** 2
+    if est.gain_sigma is not None:
+        cost = cost + ((g - 1.0) / est.gain_sigma) ** 2
+    i = int(np.argmin(cost))
+    return float(g[i]), float(grid_mm[i])
 
 
 LOCAL_T_GRID_MM = np.arange(0.0, 20.25, 0.25)
@@ -139,18 +149,5 @@ class LocalGainEstimate:
         w = self.forgetting ** (n - 1 - np.arange(n))
         dp = np.stack([s[0] for s in self.samples], axis=1)  # (grid, n, 8)
         dm = np.stack([s[1] for s in self.samples])  # (n, 8)
-        pp = (dp * dp).sum(axis=2)  # (grid, n)
-        pm = (dp * dm[None]).sum(axis=2)
-        mm = (dm * dm).sum(axis=1)  # (n,)
-        num = (w * pm).sum(axis=1)
-        den = (w * pp).sum(axis=1)
-        k = 0.0 if self.gain_sigma is None else (SCATTER_MM / self.gain_sigma) ** 2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = np.where(den + k > 1e-12, (num + k) / (den + k), 1.0)
-        g = np.clip(g, self.lo, self.hi)
-        resid = (w * (mm - 2.0 * g[:, None] * pm + g[:, None] ** 2 * pp)).sum(axis=1)
-        cost = resid / SCATTER_MM**2 + ((LOCAL_T_GRID_MM - self.threshold_prior_mm) / self.threshold_sigma_mm) ** 2
-        if self.gain_sigma is not None:
-            cost = cost + ((g - 1.0) / self.gain_sigma) ** 2
-        i = int(np.argmin(cost))
-        return float(g[i]), float(LOCAL_T_GRID_MM[i])
+        return grid_fit((dp * dp).sum(axis=2), (dp * dm[None]).sum(axis=2), (dm * dm).sum(axis=1), w,
+                        LOCAL_T_GRID_MM, self)

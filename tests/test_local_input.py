@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from forming_runs import formed_history
+from forming_runs import toolpath as _path
 
 from cellrt import finish, gain
 from cellrt import plan as planlib
@@ -18,12 +19,6 @@ from cellrt.twin import chebyshev, dead_zone, twinfile
 from fakes.plant import Plant, PlantParams
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _path(*c: float) -> np.ndarray:
-    u = np.array([0.0, *c])
-    u[0] = -float(chebyshev.start_row()[1:] @ u[1:])  # starts at 0 (h2)
-    return u
 
 
 def test_each_point_forms_beyond_its_own_threshold_and_hardens_where_it_formed():

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from forming_runs import formed_history
+from forming_runs import toolpath as _path
 
 from cellrt import gain
 from cellrt import plan as planlib
@@ -16,12 +17,6 @@ from cellrt.cycle.controller import FormingController
 from cellrt.twin import chebyshev, twinfile
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _path(*c: float) -> np.ndarray:
-    u = np.array([0.0, *c])
-    u[0] = -float(chebyshev.start_row()[1:] @ u[1:])  # starts at 0 (h2)
-    return u
 
 
 def test_a_toolpath_shallower_than_the_threshold_forms_nothing():

@@ -56,9 +56,7 @@ def make_mpc(plan: Any, twin: Twin) -> CondensedMpc:
 
 def input_threshold_mm(twin: Twin) -> float:
     """The forming threshold the twin's inputs were trained beyond (0: the raw toolpath)."""
-    config = twin.header.get("config") if isinstance(twin.header, dict) else None
-    value = config.get("input_threshold_mm", 0.0) if isinstance(config, dict) else 0.0
-    return float(value) if isinstance(value, int | float) else 0.0
+    return dead_zone.InputModel.of(twin.header).threshold_mm
 
 
 def check_twin_fits(plan: Any, twin: Twin, where: str) -> None:

@@ -33,8 +33,6 @@ import numpy as np
 
 from cellrt.twin import chebyshev
 
-MODELS = ("raw", "scaled", "local")
-
 
 @dataclass(frozen=True)
 class InputModel:
@@ -129,4 +127,4 @@ def linearize(coeffs_mm: np.ndarray, thresholds_mm: np.ndarray) -> tuple[np.ndar
     return m, o
 
 
-__all__ = ["MODELS", "InputModel", "active", "effective", "excess", "linearize", "part_inputs", "thresholds"]
+__all__ = ["InputModel", "active", "effective", "excess", "linearize", "part_inputs", "thresholds"]

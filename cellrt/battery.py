@@ -49,7 +49,7 @@ JOB_PLAN = ROOT / "plans" / "large-deformation.toml"
 SHIPPED = {"large": ROOT / "plans" / "large-deformation.toml", "moderate": ROOT / "plans" / "moderate-deformation.toml"}
 BOX_ACTIVE_MM = 1e-6  # a coefficient this close to its bound is on it (the QP's answers are exact to ~1e-9)
 MIN_TARGET_MM = 5.0  # a target shallower than this at every tracker is no forming task
-SEED_BASE = (1, 501)  # job seeds of set 0 (reported) and set 1 (tuning)
+SEED_BASE = (1, 501, 1001)  # job seeds of set 0 (reported), set 1 (tuning) and set 2 (checking a choice made on set 1)
 
 
 @dataclass(frozen=True)
@@ -161,7 +161,7 @@ def battery(per_lot: int = 20, shipped_seeds: int = 10, seed_set: int = 0) -> li
     targets: list[Target] = []
     for j, lot in enumerate(lots()):
         targets += reachable_targets(lot, per_lot, seed_set, lot_index=j)
-    first = 1 if seed_set == 0 else 11  # the paper table's seeds are 1..N; tuning uses others
+    first = 1 + 10 * seed_set  # the paper table's seeds are 1..N; tuning and checking use others
     targets += shipped_targets(range(first, first + shipped_seeds))
     return targets
 
@@ -216,7 +216,7 @@ def plan_text(base_text: str, plan_dir: Path, tables: dict[str, dict[str, Any]])
 METHODS: dict[str, dict[str, dict[str, Any]]] = {
     "plan": {},
     "scaled": {"job": {"twin": "twins/coverage-scaled.twin.npz"}, "mpc": {"finish_within_mm": None},
-               "adaptation": {"gain_forgetting": 0.5}},
+               "adaptation": {"gain_forgetting": 0.5, "gain_model_error": 0.0}},
     "paper": {
         "job": {"stop_without_gain_mm": None, "twin": "twins/paper-doe.twin.npz"},
         "mpc": {"method": "paper", "max_change_mm": None, "threshold_mm": None, "r": 1e-5},

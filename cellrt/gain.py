@@ -17,7 +17,11 @@ change dm_k = x_{k+1} - predict_0(x_k, 0):
     (g, T) = argmin  sum_k w_k |dm_k - g alpha_k(T) dp_k|^2 / s^2  +  ((T - T_0) / sigma_T)^2
 
 with recency weights w_k = forgetting^(n-1-k) (the threshold rises as the strip hardens), s the
-cycle scatter, T on a 0.25 mm grid, g in closed form for each T and bounded. A move that formed
+cycle scatter, T on a 0.25 mm grid, g in closed form for each T and bounded. With `model_error`
+rho, each cycle's weight is also divided by 1 + (rho max|dm_k| / s)^2: the residual of a cycle
+is the scatter plus the twin's own error, and that error grows with how much the cycle formed.
+Weighed by the scatter alone, a full-depth pass's 15 % (5 mm) says the threshold is millimetres
+off, and the finishing move planned on that estimate overshoots. A move that formed
 nothing is data too: it says T >= its depth. Two numbers from every cycle: the estimate cannot
 wander off along directions no move excited.
 """
@@ -46,6 +50,7 @@ class GainEstimate:
     forgetting: float = 0.7
     gain_sigma: float | None = None  # the gain's prior spread around 1 (None: no prior)
     threshold_sigma_mm: float = THRESHOLD_SIGMA_MM
+    model_error: float = 0.0  # the twin's relative error on a cycle's change (the module's rho)
     samples: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)  # (D, dp, dm)
     gain: float = 1.0
     threshold_mm: float = 0.0
@@ -68,16 +73,23 @@ class GainEstimate:
         return True
 
     def fit(self) -> tuple[float, float]:
-        n = len(self.samples)
-        w = self.forgetting ** (n - 1 - np.arange(n))
         depth = np.array([s[0] for s in self.samples])
         dp = np.stack([s[1] for s in self.samples])  # (n, 8)
         dm = np.stack([s[2] for s in self.samples])
+        w = cycle_weights(dm, self.forgetting, self.model_error)
         alpha = np.clip(1.0 - T_GRID_MM[:, None] / depth[None, :], 0.0, None)  # (grid, n)
         # The part beyond T is alpha dp: its products with itself and dm, per candidate T.
         pp = alpha * alpha * (dp * dp).sum(axis=1)
         pm = alpha * (dp * dm).sum(axis=1)
         return grid_fit(pp, pm, (dm * dm).sum(axis=1), w, T_GRID_MM, self)
+
+
+def cycle_weights(dm: np.ndarray, forgetting: float, model_error: float) -> np.ndarray:
+    """(n,) the fit's weight of each measured cycle, dm (n, 8) their measured changes: the recency
+    weight, over the cycle's variance in units of the scatter's (scatter plus the twin's error)."""
+    n = len(dm)
+    recency = forgetting ** (n - 1 - np.arange(n))
+    return recency / (1.0 + (model_error * np.abs(dm).max(axis=1) / SCATTER_MM) ** 2)
 
 
 def grid_fit(pp: np.ndarray, pm: np.ndarray, mm: np.ndarray, w: np.ndarray, grid_mm: np.ndarray,
@@ -123,6 +135,7 @@ class LocalGainEstimate:
     forgetting: float = 0.7
     gain_sigma: float | None = None
     threshold_sigma_mm: float = THRESHOLD_SIGMA_MM
+    model_error: float = 0.0
     samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (dp over the grid, dm)
     gain: float = 1.0
     threshold_mm: float = 0.0
@@ -145,9 +158,8 @@ class LocalGainEstimate:
         return True
 
     def fit(self) -> tuple[float, float]:
-        n = len(self.samples)
-        w = self.forgetting ** (n - 1 - np.arange(n))
         dp = np.stack([s[0] for s in self.samples], axis=1)  # (grid, n, 8)
         dm = np.stack([s[1] for s in self.samples])  # (n, 8)
+        w = cycle_weights(dm, self.forgetting, self.model_error)
         return grid_fit((dp * dp).sum(axis=2), (dp * dm[None]).sum(axis=2), (dm * dm).sum(axis=1), w,
                         LOCAL_T_GRID_MM, self)

@@ -1,7 +1,7 @@
 """The forming battery's per-target table and figures (cellrt/battery.py).
 
 Every row is a whole `cellrt dry-run` per mode (adaptive and static) and planning method.
-Usage: nice -n 10 python scripts/forming_battery.py [--per-lot 20] [--shipped-seeds 10] [--set 0|1]
+Usage: nice -n 10 python scripts/forming_battery.py [--per-lot 20] [--shipped-seeds 10] [--set 0|1|2]
        [--methods paper,default] [--out FILE.md] [--json FILE]
 """
 
@@ -37,7 +37,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--per-lot", type=int, default=20, help="reachable targets per lot")
     ap.add_argument("--shipped-seeds", type=int, default=10)
-    ap.add_argument("--set", type=int, default=0, choices=(0, 1), help="0: the reported seed set, 1: tuning")
+    ap.add_argument("--set", type=int, default=0, choices=(0, 1, 2),
+                    help="0: the reported seed set, 1: tuning, 2: checking a choice made on set 1")
     ap.add_argument("--methods", default="plan,paper",
                     help="comma-separated: plan (the plans as shipped), paper (the paper's method)")
     ap.add_argument("--out", help="also write the markdown here")

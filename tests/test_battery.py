@@ -46,6 +46,10 @@ def test_targets_depend_on_the_seed_set_only(targets):
     tuning = battery.reachable_targets(battery.lots()[0], 3, 1)
     assert not {t.seed for t in tuning} & {t.seed for t in targets}
     assert all(a.deflection_mm != b.deflection_mm for a, b in zip(tuning, targets[:3], strict=True))
+    checking = battery.reachable_targets(battery.lots()[0], 3, 2)
+    assert not {t.seed for t in checking} & ({t.seed for t in tuning} | {t.seed for t in targets})
+    shipped = [{t.seed for t in battery.battery(0, 2, s)} for s in (0, 1, 2)]
+    assert shipped[0] == {1, 2} and not (shipped[0] & shipped[1] or shipped[1] & shipped[2] or shipped[0] & shipped[2])
 
 
 def test_admissible_rejects_what_the_planner_cannot_plan():

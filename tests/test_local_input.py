@@ -139,6 +139,46 @@ def test_the_local_gain_estimate_finds_the_stiff_lots_threshold(setup):
     assert ctl.gain.gain == pytest.approx(1.0, abs=0.2)
 
 
+def test_a_cycles_weight_falls_with_what_it_formed_when_the_twin_errs_relatively():
+    dm = np.array([[0.0] * 7 + [-36.0], [0.0] * 7 + [-10.0], np.zeros(8)])
+    np.testing.assert_allclose(gain.cycle_weights(dm, 0.5, 0.0), [0.25, 0.5, 1.0])  # recency alone
+    w = gain.cycle_weights(dm, 1.0, 0.2)
+    # 36 mm formed, a 20 % model error: 7.2 mm of expected misfit against the 0.5 mm scatter.
+    np.testing.assert_allclose(w, [1.0 / (1.0 + (0.2 * 36.0 / gain.SCATTER_MM) ** 2),
+                                   1.0 / (1.0 + (0.2 * 10.0 / gain.SCATTER_MM) ** 2), 1.0])
+
+
+def test_one_pass_that_formed_less_than_predicted_moves_the_threshold_less_with_the_twins_error(setup):
+    """Two full-depth passes formed as the twin predicts at T_0 = 8 mm, then a shallower third
+    formed 15 % less (the twin's own error, as on a stiff coupon). Weighed by the scatter alone the
+    fit reads a threshold millimetres higher; weighed with a 20 % model error it stays near 8."""
+    _, twin = setup
+    deep, shallow = _path(-20.5, 8.0, -1.0, 0.5), _path(-9.9, 8.0, -1.0, -0.2)  # 44 and 28 mm deep
+    history = [chebyshev.evaluate(c) for c in (deep, deep, shallow)]
+    x = np.zeros(8)
+    shapes, formed = [x], [1.0, 1.0, 0.85]
+    for k in range(3):
+        e = dead_zone.part_inputs(np.asarray(history[:k + 1]), np.array([8.0]), 0.1)[0, -1]
+        z = twin.lift(x)
+        free = twin.decode(twin.step(z, np.zeros(5)))
+        x = free + formed[k] * (twin.decode(twin.step(z, e)) - free)
+        shapes.append(x)
+
+    def estimate(model_error: float) -> list[float]:
+        est = gain.LocalGainEstimate(twin, 0.1, threshold_prior_mm=8.0, gain_sigma=0.2, threshold_sigma_mm=3.0,
+                                     forgetting=1.0, model_error=model_error)
+        out = []
+        for k in range(3):
+            assert est.add(shapes[k], history[:k + 1], shapes[k + 1])
+            out.append(est.threshold_mm)
+        return out
+
+    scatter_only, with_error = estimate(0.0), estimate(0.2)
+    assert scatter_only[:2] == pytest.approx([8.0, 8.0], abs=0.3)  # the passes the twin predicts
+    assert scatter_only[2] > 9.5  # one pass's 15 % read as a threshold 1.5 mm and more too high
+    assert abs(with_error[2] - 8.0) < 0.5 * abs(scatter_only[2] - 8.0)
+
+
 def test_a_restored_local_controller_has_the_same_memory_estimate_and_next_move(setup):
     plan, twin = setup
     plant = _stiff_plant(plan, 3)

@@ -190,11 +190,11 @@ class FormingController:
         if a.mode == "gain" and self.local:
             self.gain = gain.LocalGainEstimate(twin, self.input_model.hardening, a.gain_min, a.gain_max, prior or 0.0,
                                                gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
-                                               forgetting=a.gain_forgetting)
+                                               forgetting=a.gain_forgetting, model_error=a.gain_model_error)
         elif a.mode == "gain":
             self.gain = gain.GainEstimate(twin, a.gain_min, a.gain_max, prior or 0.0,
                                           gain_sigma=a.gain_sigma, threshold_sigma_mm=a.threshold_sigma_mm,
-                                          forgetting=a.gain_forgetting)
+                                          forgetting=a.gain_forgetting, model_error=a.gain_model_error)
 
     # --- measurements ---------------------------------------------------------------------
 

@@ -20,10 +20,10 @@ with recency weights w_k = forgetting^(n-1-k) (the threshold rises as the strip 
 cycle scatter, T on a 0.25 mm grid, g in closed form for each T and bounded. With `model_error`
 rho, each cycle's weight is also divided by 1 + (rho max|dm_k| / s)^2: the residual of a cycle
 is the scatter plus the twin's own error, and that error grows with how much the cycle formed.
-Weighed by the scatter alone, a full-depth pass's 15 % (5 mm) says the threshold is millimetres
-off, and the finishing move planned on that estimate overshoots. A move that formed
-nothing is data too: it says T >= its depth. Two numbers from every cycle: the estimate cannot
-wander off along directions no move excited.
+Weighed by the scatter alone, one pass that formed 15 % (2 mm at the tip) less than predicted
+reads as a threshold 2 to 3 mm off, and the finishing move planned on that estimate overshoots. A
+move that formed nothing is data too: it says T >= its depth. Two numbers from every cycle: the
+estimate cannot wander off along directions no move excited.
 """
 
 from __future__ import annotations

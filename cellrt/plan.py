@@ -88,7 +88,7 @@ class AdaptationSection(_S, kw_only=True):
     # The twin's relative error on one cycle's change (0: none). A cycle's residual in the fit is
     # scatter plus the twin's own error, which grows with how much the cycle formed, so each cycle
     # weighs 1 / (s^2 + (gain_model_error x its largest measured change)^2): one pass that formed
-    # 15 % less than predicted then no longer moves the threshold by millimetres (cellrt/gain.py).
+    # 15 % less than predicted then moves the threshold half as far (cellrt/gain.py).
     gain_model_error: Annotated[float, Meta(ge=0, le=1)] = 0.0
 
 

@@ -48,3 +48,11 @@ def router(bus_endpoint):
 def _no_leftover_processes():
     yield
     procs.stop_all()
+
+
+def pytest_terminal_summary(terminalreporter):
+    """A rerun passed test's first failure, in full: the summary otherwise names it only, and a
+    realtime test that misses a deadline now and then is diagnosed from what it said then."""
+    for rep in terminalreporter.stats.get("rerun", []):
+        terminalreporter.write_sep("-", f"first failure of {rep.nodeid} (it was rerun)")
+        terminalreporter.write_line(rep.longreprtext[-4000:])

@@ -89,7 +89,7 @@ class ProcessGroup:
         main = threading.current_thread() is threading.main_thread()
         proc = subprocess.Popen(
             [sys.executable, *args],
-            stdin=subprocess.PIPE,  # the lifeline: never written, closed to ask the child to stop
+            stdin=subprocess.PIPE,  # the lifeline: lifeline.ask_to_stop writes STOP and closes it
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -144,9 +144,7 @@ class ProcessGroup:
 
 
 def _hang_up(proc: subprocess.Popen) -> None:
-    if proc.stdin is not None:
-        with contextlib.suppress(OSError):
-            proc.stdin.close()
+    lifeline.ask_to_stop(proc.stdin)
 
 
 def _wait_all(children: list[Child], timeout_s: float) -> list[Child]:

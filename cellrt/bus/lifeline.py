@@ -2,11 +2,17 @@
 
 A launcher (cellrt.launch.ProcessGroup) gives each child the read end of a pipe as its stdin and
 keeps the write end. The child watches it on a thread (`watch`): end of file means either the
-launcher asks it to stop (it closed the pipe on purpose: the ordered shutdown, before any signal),
-or the launcher is gone, however it died (the kernel closes a dead process's files, SIGKILL
-included). Both end the child's main loop exactly as SIGTERM does (devices stopped, log closed,
+launcher asks it to stop (`ask_to_stop`: it writes STOP, then closes the pipe: the ordered
+shutdown, before any signal), or the launcher is gone, however it died (the kernel closes a dead
+process's files, SIGKILL included; a dead launcher wrote no STOP). Both end the child's main loop exactly as SIGTERM does (devices stopped, log closed,
 sessions closed). When the launcher is gone, a backstop ends the process hard after
 `ORPHAN_EXIT_S` if its own shutdown hangs, so no child is left behind.
+
+Why the token and not the parent's pid: the kernel closes a dying process's files before it
+reparents its children, and a launcher with several threads is not reparented from until its last
+thread is gone, so a child that reads the end of file may still see the launcher as its parent.
+Told by the pid alone, a loaded machine took that for an ordered stop now and then: no backstop,
+and the child outlived its launcher by seconds.
 
 Why a pipe rather than PR_SET_PDEATHSIG alone: the kernel sends that signal when the *thread*
 that forked the child ends, not the process (a launcher that starts children from a worker
@@ -29,11 +35,13 @@ import signal
 import stat
 import threading
 from collections.abc import Callable, Iterator
+from typing import IO
 
 log = logging.getLogger("cellrt.bus.lifeline")
 
 LIFELINE_ENV = "CELLRT_LIFELINE"  # "<launcher pid>:<1 if PR_SET_PDEATHSIG is wanted>"
 ORPHAN_EXIT_S = 2.5  # a child whose launcher died exits at the latest this long after
+STOP = b"stop\n"  # what a launcher writes on a lifeline before it closes it to ask the child to stop
 _PR_SET_PDEATHSIG = 1
 
 
@@ -78,10 +86,12 @@ def watch(on_end: Callable[[], None]) -> bool:
         return False
 
     def run() -> None:
+        asked = b""
         with contextlib.suppress(OSError):
-            while os.read(0, 4096):
-                pass
-        orphaned = os.getppid() != launcher
+            while chunk := os.read(0, 4096):
+                asked = (asked + chunk)[-len(STOP):]
+        # Only a live launcher writes STOP; one that died after asking is caught by the parent check.
+        orphaned = asked != STOP or os.getppid() != launcher
         if orphaned:
             log.error("the launcher (pid %d) is gone: stopping", launcher)
             backstop = threading.Timer(ORPHAN_EXIT_S, os._exit, args=(3,))
@@ -94,6 +104,17 @@ def watch(on_end: Callable[[], None]) -> bool:
     # A launcher that died before we got here has closed the pipe already: the thread sees it at once.
     threading.Thread(target=run, name="lifeline", daemon=True).start()
     return True
+
+
+def ask_to_stop(pipe: IO[bytes] | None) -> None:
+    """In a launcher: ask the child at the other end of `pipe` (its lifeline) to stop, in order."""
+    if pipe is None or pipe.closed:  # asked already
+        return
+    with contextlib.suppress(OSError):
+        pipe.write(STOP)
+        pipe.flush()
+    with contextlib.suppress(OSError):  # a child that is gone already: nothing to ask
+        pipe.close()
 
 
 @contextlib.contextmanager

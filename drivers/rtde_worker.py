@@ -19,6 +19,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import os
+import signal
 import socket
 import threading
 import time
@@ -28,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from cellrt.bus import lifeline
 from drivers.rtde_child import DASHBOARD_PORT, S_LEN, S_SEQ, WorkerError, _Shared, _worker_main
 
 log = logging.getLogger("cellrt.driver.ur")
@@ -51,6 +54,9 @@ class RtdeWorker:
         self._conn: Connection | None = None
         self._lock = threading.Lock()  # one call at a time
         self.busy = ""
+        # Orphaned, the driver's own shutdown may hang on this child (a close to a dying controller);
+        # the lifeline's backstop then kills it with the driver, so that nothing outlives the launcher.
+        lifeline.at_backstop(self._kill_now)
 
     @property
     def alive(self) -> bool:
@@ -130,6 +136,12 @@ class RtdeWorker:
                     return copy if a > 0 else None
             time.sleep(0)
         return None
+
+    def _kill_now(self) -> None:
+        proc = self._proc
+        if proc is not None and proc.pid is not None:
+            with contextlib.suppress(OSError):
+                os.kill(proc.pid, signal.SIGKILL)
 
     def close(self, timeout_s: float = 3.0) -> None:
         if self.alive:

@@ -18,6 +18,7 @@ CHILD = """
 import sys, threading, time
 from cellrt.bus import lifeline
 ended = threading.Event()
+lifeline.at_backstop(lambda: print("last rites", flush=True))
 assert lifeline.watch(ended.set)
 print("watching", flush=True)
 ended.wait()
@@ -44,6 +45,7 @@ def test_a_lifeline_that_ends_without_stop_arms_the_backstop_though_the_parent_i
         assert p.stdout.readline().strip() == b"ended"
         t0 = time.monotonic()
         assert p.wait(timeout=lifeline.ORPHAN_EXIT_S + 15.0) == 3  # the backstop's os._exit(3)
+        assert p.stdout.readline().strip() == b"last rites"  # what it must end of its own, first
         assert time.monotonic() - t0 >= lifeline.ORPHAN_EXIT_S - 0.5
     finally:
         p.kill()
@@ -59,6 +61,8 @@ def test_an_ordered_stop_leaves_the_child_its_own_shutdown():
         assert p.stdout.readline().strip() == b"ended"
         time.sleep(lifeline.ORPHAN_EXIT_S + 1.5)
         assert p.poll() is None  # no backstop: the launcher, alive, keeps its own deadlines
+        p.kill()
+        assert p.wait(timeout=15.0) == -9 and p.stdout.read() == b""  # and no last rites
     finally:
         p.kill()
         p.wait()

@@ -6,7 +6,8 @@ launcher asks it to stop (`ask_to_stop`: it writes STOP, then closes the pipe: t
 shutdown, before any signal), or the launcher is gone, however it died (the kernel closes a dead
 process's files, SIGKILL included; a dead launcher wrote no STOP). Both end the child's main loop exactly as SIGTERM does (devices stopped, log closed,
 sessions closed). When the launcher is gone, a backstop ends the process hard after
-`ORPHAN_EXIT_S` if its own shutdown hangs, so no child is left behind.
+`ORPHAN_EXIT_S` if its own shutdown hangs, first killing what it started itself and registered
+(`at_backstop`), so no child is left behind.
 
 Why the token and not the parent's pid: the kernel closes a dying process's files before it
 reparents its children, and a launcher with several threads is not reparented from until its last
@@ -42,6 +43,20 @@ log = logging.getLogger("cellrt.bus.lifeline")
 LIFELINE_ENV = "CELLRT_LIFELINE"  # "<launcher pid>:<1 if PR_SET_PDEATHSIG is wanted>"
 ORPHAN_EXIT_S = 2.5  # a child whose launcher died exits at the latest this long after
 STOP = b"stop\n"  # what a launcher writes on a lifeline before it closes it to ask the child to stop
+_last_rites: list[Callable[[], None]] = []
+
+
+def at_backstop(rite: Callable[[], None]) -> None:
+    """Run `rite` just before the backstop ends this orphaned process: for processes of our own that
+    the kernel would leave behind (a driver's ur_rtde worker). Quick, no waiting: a kill, not a close."""
+    _last_rites.append(rite)
+
+
+def _backstop() -> None:
+    for rite in list(_last_rites):
+        with contextlib.suppress(BaseException):
+            rite()
+    os._exit(3)
 _PR_SET_PDEATHSIG = 1
 
 
@@ -94,7 +109,7 @@ def watch(on_end: Callable[[], None]) -> bool:
         orphaned = asked != STOP or os.getppid() != launcher
         if orphaned:
             log.error("the launcher (pid %d) is gone: stopping", launcher)
-            backstop = threading.Timer(ORPHAN_EXIT_S, os._exit, args=(3,))
+            backstop = threading.Timer(ORPHAN_EXIT_S, _backstop)
             backstop.daemon = True
             backstop.start()
         else:

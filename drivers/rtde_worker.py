@@ -24,6 +24,7 @@ import signal
 import socket
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
@@ -34,6 +35,19 @@ from cellrt.bus import lifeline
 from drivers.rtde_child import DASHBOARD_PORT, S_LEN, S_SEQ, WorkerError, _Shared, _worker_main
 
 log = logging.getLogger("cellrt.driver.ur")
+
+# Orphaned, a driver's own shutdown may hang on its child (a close to a dying controller); the
+# lifeline's backstop then kills every live child with the driver, so that nothing outlives the
+# launcher. A weak set: a driver that reconnects drops its old workers, and they must not be kept.
+_workers: weakref.WeakSet[RtdeWorker] = weakref.WeakSet()
+
+
+def _kill_workers_now() -> None:
+    for w in list(_workers):
+        w._kill_now()
+
+
+lifeline.at_backstop(_kill_workers_now)
 
 # --- the driver side --------------------------------------------------------------------------------
 
@@ -54,9 +68,7 @@ class RtdeWorker:
         self._conn: Connection | None = None
         self._lock = threading.Lock()  # one call at a time
         self.busy = ""
-        # Orphaned, the driver's own shutdown may hang on this child (a close to a dying controller);
-        # the lifeline's backstop then kills it with the driver, so that nothing outlives the launcher.
-        lifeline.at_backstop(self._kill_now)
+        _workers.add(self)
 
     @property
     def alive(self) -> bool:

@@ -4,8 +4,8 @@ A launcher (cellrt.launch.ProcessGroup) gives each child the read end of a pipe 
 keeps the write end. The child watches it on a thread (`watch`): end of file means either the
 launcher asks it to stop (`ask_to_stop`: it writes STOP, then closes the pipe: the ordered
 shutdown, before any signal), or the launcher is gone, however it died (the kernel closes a dead
-process's files, SIGKILL included; a dead launcher wrote no STOP). Both end the child's main loop exactly as SIGTERM does (devices stopped, log closed,
-sessions closed). When the launcher is gone, a backstop ends the process hard after
+process's files, SIGKILL included; a dead launcher wrote no STOP). Both end the child's main loop
+exactly as SIGTERM does (devices stopped, log closed, sessions closed). When the launcher is gone, a backstop ends the process hard after
 `ORPHAN_EXIT_S` if its own shutdown hangs, first killing what it started itself and registered
 (`at_backstop`), so no child is left behind.
 
@@ -43,6 +43,7 @@ log = logging.getLogger("cellrt.bus.lifeline")
 LIFELINE_ENV = "CELLRT_LIFELINE"  # "<launcher pid>:<1 if PR_SET_PDEATHSIG is wanted>"
 ORPHAN_EXIT_S = 2.5  # a child whose launcher died exits at the latest this long after
 STOP = b"stop\n"  # what a launcher writes on a lifeline before it closes it to ask the child to stop
+_PR_SET_PDEATHSIG = 1
 _last_rites: list[Callable[[], None]] = []
 
 
@@ -57,7 +58,6 @@ def _backstop() -> None:
         with contextlib.suppress(BaseException):
             rite()
     os._exit(3)
-_PR_SET_PDEATHSIG = 1
 
 
 def child_env(from_main_thread: bool) -> dict[str, str]:
